@@ -53,7 +53,7 @@ from pbd_nodes.params import (
 )
 from pbd_nodes.qos import LATCHED_QOS
 from pbd_nodes.ros_convert import plan_messages
-from pbd_nodes.service import alignment_text
+from pbd_nodes.service import alignment_text, plan_metrics, plan_refusal
 
 
 class PlannerNode(PbdNode):
@@ -122,6 +122,12 @@ class PlannerNode(PbdNode):
         except PbdError as exc:
             frame = f" with the {frame_text}" if frame_text else ""
             return trigger_reply(response, False, f"cannot plan from {where}{frame}: {exc}")
+        # the CLI's rule: a plan short of the goal, or leaving the demonstrated free space,
+        # is neither published as a trajectory nor executed
+        refusal = plan_refusal(plan_metrics(model, result, task_frame)["plan"], result)
+        if refusal:
+            return trigger_reply(response, False, f"cannot plan from {where}: {refusal}; "
+                                 "nothing published or executed")
         Q, T = result.configurations, result.time_from_start
         if from_demo:
             T = with_approach(Q, T, q0)
@@ -132,8 +138,7 @@ class PlannerNode(PbdNode):
         self.traj_pub.publish(traj)
         length = float(np.sum(np.linalg.norm(np.diff(result.tool_positions, axis=0), axis=1)))
         text = (f"planned {len(Q)} poses, {result.duration:.2f} s, tool path {length:.3f} m, "
-                + ("reached the goal" if result.reached_goal
-                   else f"stopped: {result.stop_reason}")
+                "reached the goal"
                 + (f"; {alignment_text(result.aligned_start)}" if result.aligned_start
                    else "")
                 + (f"; in the {frame_text}" if frame_text else ""))

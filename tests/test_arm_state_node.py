@@ -21,6 +21,7 @@ import pytest
 pytest.importorskip("rclpy")
 
 from live_suite import call_when_fresh, driving
+from model_edits import half_swept
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
@@ -270,6 +271,20 @@ def test_execute_false_never_moves_the_arm(tmp_path: Path) -> None:
         np.testing.assert_allclose(last, q0, atol=1e-12)
         ok, _ = _set_parameter(client, "planner", "execute", True)
         assert ok
+        # a plan that stops short of the goal is neither published nor executed
+        plans = client.inbox(JointTrajectory, "/plan/joint_trajectory")
+        assert plans.wait(timeout=10.0) is not None  # the plan above, latched
+        seen = len(plans)
+        half = half_swept(bag_dir / "model", tmp_path / "half")
+        (bag_dir / "model").rename(tmp_path / "full")
+        shutil.copytree(half, bag_dir / "model")
+        ok, msg = call_when_fresh(client, "/planner/plan")
+        assert not ok and "stops short of the goal" in msg, msg
+        assert "nothing published or executed" in msg, msg
+        time.sleep(0.5)
+        assert len(commands) == 0 and len(plans) == seen
+        shutil.rmtree(bag_dir / "model")
+        (tmp_path / "full").rename(bag_dir / "model")
         ok, msg = client.call("/planner/plan", timeout=180.0)
         assert ok and "executed on the arm" in msg, msg  # the same setup does move it
         assert len(commands) == 1

@@ -34,6 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BAGS = ROOT / "bags"
 sys.path.insert(0, str(ROOT / "bench"))
 from fuzz import synthetic_demo  # noqa: E402
+from model_edits import edited_model, half_swept  # noqa: E402
 
 WAM = tuple(f"wam_j{i}" for i in range(1, 8))
 T0 = 1_700_000_000.0
@@ -424,16 +425,6 @@ def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def _damaged(model: Path, dst: Path, edit: dict[str, object]) -> Path:
-    shutil.copytree(model, dst)
-    with np.load(dst / "arrays.npz") as npz:
-        arrays = {k: npz[k] for k in npz.files}
-    for key, value in edit.items():
-        arrays[key] = value(arrays[key]) if callable(value) else value
-    np.savez_compressed(dst / "arrays.npz", **arrays)
-    return dst
-
-
 @pytest.mark.slow
 def test_every_model_file_is_checked_and_named(model: Path, tmp_path: Path) -> None:
     assert TaskModel.load(model).demo_names  # the clean model loads
@@ -447,15 +438,15 @@ def test_every_model_file_is_checked_and_named(model: Path, tmp_path: Path) -> N
         a[3, 1] = np.nan
         return a
 
-    cases["NaN points"] = (_damaged(model, tmp_path / "nan", {"traj2_points": nan_at})
+    cases["NaN points"] = (edited_model(model, tmp_path / "nan", {"traj2_points": nan_at})
                            / "arrays.npz", "traj2_points (demo demo_002) holds NaN or inf "
                            "(first at index [3, 1])")
-    cases["6 joints"] = (_damaged(model, tmp_path / "shape", {
+    cases["6 joints"] = (edited_model(model, tmp_path / "shape", {
         "traj0_configurations": lambda a: a[:, :6]}) / "arrays.npz",
         "traj0_configurations (demo demo_000) has shape")
-    cases["inf grid"] = (_damaged(model, tmp_path / "inf", {"grid_origin": np.array(
+    cases["inf grid"] = (edited_model(model, tmp_path / "inf", {"grid_origin": np.array(
         [np.inf, 0, 0])}) / "arrays.npz", "grid_origin")
-    cases["huge grid"] = (_damaged(model, tmp_path / "huge", {"grid_origin": np.array(
+    cases["huge grid"] = (edited_model(model, tmp_path / "huge", {"grid_origin": np.array(
         [1e308, 0, 0])}) / "arrays.npz", "grid_origin (model array) holds 1e+308")
     trunc = shutil.copytree(model, tmp_path / "trunc")
     data = (trunc / "arrays.npz").read_bytes()
@@ -497,7 +488,7 @@ def test_damaged_model_on_the_command_line(model: Path, tmp_path: Path) -> None:
     refused(pbd("answer", str(bad), "q1", "a"), npz)
     refused(pbd("report", str(bad), "-o", str(tmp_path / "r")), npz)
     assert not (tmp_path / "p").exists()
-    six = _damaged(model, tmp_path / "six", {f"traj{i}_configurations": lambda a: a[:, :6]
+    six = edited_model(model, tmp_path / "six", {f"traj{i}_configurations": lambda a: a[:, :6]
                                              for i in range(6)})
     line = refused(pbd("plan", str(six), "-o", str(tmp_path / "p")), "arrays.npz",
                    "traj0_configurations")
@@ -514,19 +505,8 @@ def test_a_plan_that_does_not_reach_the_goal_is_refused_and_not_written(
     r = pbd("plan", str(model), "-o", str(tmp_path / "ok"), "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["plan"]["reached_goal"], r.stderr
     # the known-safe space ends half way: the walk stops short of the goal
+    half = half_swept(model, tmp_path / "half")
     m = TaskModel.load(model)
-    tool = m.trajectories[0].tool_positions
-    axis = int(np.argmax(np.abs(tool[-1] - tool[0])))
-    shape = tuple(int(s) for s in m.grid.shape)
-    marked = m.grid.marked.copy()
-    cut = int((0.5 * (tool[0, axis] + tool[-1, axis]) - m.grid.origin[axis])
-              / m.grid.resolution)
-    index: list[slice] = [slice(None)] * 3
-    index[axis] = slice(cut, None) if tool[-1, axis] > tool[0, axis] else slice(0, cut)
-    marked[tuple(index)] = False
-    half = _damaged(model, tmp_path / "half", {
-        "grid_marked_bits": np.packbits(marked.reshape(-1)),
-        "grid_level": np.zeros(int(np.prod(shape)), dtype=np.uint8)})
     for extra in ((), ("--json",)):
         line = refused(pbd("plan", str(half), "-o", str(tmp_path / "p"), *extra),
                        str(half), "stops short of the goal", "no plan bag written")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -13,7 +14,7 @@ from typing import Any
 from pbd_core.errors import BagError
 from pbd_msgs_py import convert
 from pbd_msgs_py.bag_metadata import METADATA
-from pbd_msgs_py.read import _msg_class, scan_bag
+from pbd_msgs_py.read import ScannedBag, _msg_class, scan_bag
 from pbd_msgs_py.scan import bag_problem
 from pbd_msgs_py.write import close_chunk, open_writer, use_checked_zstd, write_message
 
@@ -55,6 +56,106 @@ def _aside(f: Path) -> Path:
     return dst
 
 
+def _write_scans(bag: ScannedBag, out: Path, problems: list[str]) -> dict[str, int]:
+    """Write every readable schema, channel (with its offered QoS) and message of the
+    scanned ``bag`` into the new bag directory ``out`` (chunks of at most 0.5 s or
+    256 KiB, with CRCs: `write_message`); what cannot be used goes to ``problems``.
+    Returns the message count per topic."""
+    from rosbags.rosbag2.storage_mcap import get_qos
+
+    store = convert.typestore()
+    counts: dict[str, int] = {}
+    writer = open_writer(out)
+    with writer:
+        use_checked_zstd(writer)
+        conns: dict[tuple[str, str], Any] = {}
+        for f, scan in bag.scans:
+            by_cid: dict[int, Any] = {}
+            for cid, (topic, sid) in scan.channels.items():
+                name, encoding, data = scan.schemas.get(sid, ("", "", b""))
+                if not name:
+                    problems.append(f"{f.name}: channel {topic} has no schema; skipped")
+                    continue
+                try:
+                    msgtype = _msg_class(store, name, encoding, data)
+                    enc, meta = scan.channel_meta.get(cid, ("cdr", b""))
+                    key = (topic, msgtype)
+                    if key not in conns:
+                        conns[key] = writer.add_connection(
+                            topic, msgtype, typestore=store, serialization_format=enc or "cdr",
+                            offered_qos_profiles=get_qos(meta) if meta else [],
+                        )
+                except Exception as err:  # a damaged schema or channel
+                    problems.append(f"{f.name}: channel {topic} unusable "
+                                    f"({bag_problem(err)}); skipped")
+                    continue
+                by_cid[cid] = conns[key]
+            for cid, ts, raw in sorted(scan.messages, key=lambda m: m[1]):
+                conn = by_cid.get(cid)
+                if conn is None:
+                    continue
+                write_message(writer, conn, ts, raw)
+                counts[conn.topic] = counts.get(conn.topic, 0) + 1
+        close_chunk(writer)
+    return counts
+
+
+def _rewrite(p: Path, bag: ScannedBag, problems: list[str],
+             before_replace: Callable[[], None]) -> dict[str, int]:
+    """Rewrite the bag directory ``p`` from its scan: the new bag is assembled in a
+    temporary directory next to it, ``before_replace()`` runs, then the new MCAP file and
+    metadata.yaml are moved in. A failure (disk full, ...) leaves the bag as it was and
+    raises `BagError`."""
+    import tempfile
+
+    tmp_root = Path(tempfile.mkdtemp(prefix=f".{p.name}.rewrite.", dir=p.parent))
+    out = tmp_root / p.name
+    try:
+        counts = _write_scans(bag, out, problems)
+        check = scan_bag(out)
+        if check.counts() != counts:
+            raise BagError(p, f"the rewritten bag reads back as {check.counts()}, "
+                           f"not {counts}; the bag is unchanged")
+        before_replace()
+        os.replace(out / f"{p.name}.mcap", p / f"{p.name}.mcap")
+        os.replace(out / METADATA, p / METADATA)
+    except BagError:
+        raise
+    except Exception as err:
+        raise BagError(p, f"cannot rewrite the bag: {bag_problem(err)}; the bag is "
+                       "unchanged") from None
+    finally:
+        shutil.rmtree(tmp_root, ignore_errors=True)
+    return counts
+
+
+def rechunk_bag(path: str | Path) -> dict[str, int]:
+    """Rewrite an intact rosbag2 MCAP directory with the chunks pbd writes today (at most
+    0.5 s or 256 KiB of records, each with its CRCs), so that one damaged byte costs at
+    most one short chunk: a bag written before that rule, made as robust as a new one.
+    Every message is written back byte for byte, in log-time order, on its own channel and
+    QoS; the result is checked to read back the same before it replaces the original.
+    Returns the message count per topic. A damaged bag is refused (`recover_bag` it)."""
+    p = Path(path)
+    if not p.is_dir():
+        raise BagError(p, "not a rosbag2 directory" if os.path.lexists(p)
+                       else "does not exist")
+    bag = scan_bag(p)
+    problems = [f"{f.name}: {scan.summary}" for f, scan in bag.scans if scan.summary]
+    if problems or bag.notes:
+        raise BagError(p, f"{'; '.join(problems + bag.notes)}; recover it first (pbd recover)")
+    if len(bag.scans) != 1 or bag.scans[0][0] == p:
+        raise BagError(p, "rechunking takes a bag of one MCAP file")
+    before = sorted((scan.channels[c][0], ts, bytes(raw))
+                    for _, scan in bag.scans for c, ts, raw in scan.messages)
+    counts = _rewrite(p, bag, problems, lambda: None)
+    after = scan_bag(p)
+    if sorted((scan.channels[c][0], ts, bytes(raw))
+              for _, scan in after.scans for c, ts, raw in scan.messages) != before:
+        raise BagError(p, "the rechunked bag holds other messages than the original")
+    return counts
+
+
 def recover_bag(path: str | Path) -> RecoveryReport:
     """Rebuild a rosbag2 MCAP directory whose writer died or whose files are damaged
     (like ``ros2 bag reindex`` plus ``mcap recover``).
@@ -69,10 +170,6 @@ def recover_bag(path: str | Path) -> RecoveryReport:
     temporary directory and moved in only when complete, so a failure (disk full, ...)
     leaves the bag as it was and raises :class:`BagError`.
     """
-    import tempfile
-
-    from rosbags.rosbag2.storage_mcap import get_qos
-
     p = Path(path)
     if not p.is_dir():
         raise BagError(p, "not a rosbag2 directory" if os.path.lexists(p)
@@ -85,57 +182,15 @@ def recover_bag(path: str | Path) -> RecoveryReport:
         raise BagError(p, "is a sqlite3 bag; pbd recover rebuilds MCAP bags (convert it with "
                        f"ros2 bag convert): {'; '.join(problems + bag.notes)}")
     problems.extend(bag.notes)
-    store = convert.typestore()
-    scans = bag.scans
-    if not any(scan.messages or scan.channels for _, scan in scans):
+    if not any(scan.messages or scan.channels for _, scan in bag.scans):
         raise BagError(p, "; ".join(problems) + "; no message could be recovered")
-    tmp_root = Path(tempfile.mkdtemp(prefix=f".{p.name}.recover.", dir=p.parent))
-    out = tmp_root / p.name
-    counts: dict[str, int] = {}
-    try:
-        writer = open_writer(out)
-        with writer:
-            use_checked_zstd(writer)
-            conns: dict[tuple[str, str], Any] = {}
-            for f, scan in scans:
-                by_cid: dict[int, Any] = {}
-                for cid, (topic, sid) in scan.channels.items():
-                    name, encoding, data = scan.schemas.get(sid, ("", "", b""))
-                    if not name:
-                        problems.append(f"{f.name}: channel {topic} has no schema; skipped")
-                        continue
-                    try:
-                        msgtype = _msg_class(store, name, encoding, data)
-                        enc, meta = scan.channel_meta.get(cid, ("cdr", b""))
-                        key = (topic, msgtype)
-                        if key not in conns:
-                            conns[key] = writer.add_connection(
-                                topic, msgtype, typestore=store, serialization_format=enc or "cdr",
-                                offered_qos_profiles=get_qos(meta) if meta else [],
-                            )
-                    except Exception as err:  # a damaged schema or channel
-                        problems.append(f"{f.name}: channel {topic} unusable "
-                                        f"({bag_problem(err)}); skipped")
-                        continue
-                    by_cid[cid] = conns[key]
-                for cid, ts, raw in sorted(scan.messages, key=lambda m: m[1]):
-                    conn = by_cid.get(cid)
-                    if conn is None:
-                        continue
-                    write_message(writer, conn, ts, raw)
-                    counts[conn.topic] = counts.get(conn.topic, 0) + 1
-            close_chunk(writer)
-        kept = [_aside(f) for f, _ in scans]
+    kept: list[Path] = []
+
+    def keep_originals() -> None:
+        kept.extend(_aside(f) for f, _ in bag.scans)
         meta_file = p / METADATA
         if os.path.lexists(meta_file) and any(n.startswith(METADATA) for n in bag.notes):
             kept.append(_aside(meta_file))
-        os.replace(out / f"{p.name}.mcap", p / f"{p.name}.mcap")
-        os.replace(out / METADATA, meta_file)
-    except BagError:
-        raise
-    except Exception as err:
-        raise BagError(p, f"cannot recover the bag: {bag_problem(err)}; the bag is "
-                       "unchanged") from None
-    finally:
-        shutil.rmtree(tmp_root, ignore_errors=True)
+
+    counts = _rewrite(p, bag, problems, keep_originals)
     return RecoveryReport(p, counts, tuple(problems), True, tuple(kept))

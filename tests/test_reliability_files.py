@@ -105,6 +105,51 @@ def chunk_table(mcap_file: Path) -> list[tuple[int, int, int, int]]:
     return sorted(rows)
 
 
+def test_the_committed_bags_have_chunks_of_at_most_half_a_second_or_256_kib() -> None:
+    from pbd_msgs_py.scan import CHUNK_BYTES
+
+    files = sorted(BAGS.rglob("*.mcap"))
+    assert len(files) >= 150
+    for f in files:
+        for _, span, size, _ in chunk_table(f):
+            assert span <= 500_000_000 and size <= CHUNK_BYTES, (f, span, size)
+
+
+def test_rechunking_an_old_bag_keeps_every_message(tmp_path: Path) -> None:
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+
+    from pbd_msgs_py import convert
+    from pbd_msgs_py.recover import rechunk_bag
+    from pbd_msgs_py.write import JointStateCdr
+
+    d = demo(seconds=6.0)
+    old = tmp_path / "demo_000"  # as pbd wrote bags before: rosbags' own 1 MiB chunks
+    store = convert.typestore()
+    writer = Writer(old, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    with writer:
+        conn = writer.add_connection("/joint_states", convert.JOINT_STATE, typestore=store)
+        cdr = JointStateCdr(d.joint_names, store)
+        for t, q in zip(d.stamps.tolist(), d.positions, strict=True):
+            writer.write(conn, round(t * 1e9), cdr.serialize(t, q))
+    assert max(span for _, span, _, _ in chunk_table(old / "demo_000.mcap")) > 5e8
+    before = read_demonstration(old)
+    counts = rechunk_bag(old)
+    assert counts == {"/joint_states": len(d.stamps)}
+    assert max(span for _, span, _, _ in chunk_table(old / "demo_000.mcap")) <= 5e8
+    after = read_demonstration(old)
+    np.testing.assert_array_equal(after.positions, before.positions)
+    np.testing.assert_array_equal(after.stamps, before.stamps)
+    assert sorted(p.name for p in old.iterdir()) == ["demo_000.mcap", "metadata.yaml"]
+    # a damaged bag is not rechunked: it is recovered (its originals kept)
+    data = bytearray((old / "demo_000.mcap").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (old / "demo_000.mcap").write_bytes(bytes(data))
+    with pytest.raises(BagError, match="recover it first"):
+        rechunk_bag(old)
+    assert (old / "demo_000.mcap").read_bytes() == bytes(data)
+
+
 @pytest.mark.slow
 def test_every_bag_pbd_writes_has_chunks_of_at_most_half_a_second_or_256_kib(
         tmp_path: Path) -> None:

@@ -14,7 +14,7 @@ rosbag2_bagfile_information:
   message_count: 8440
   relative_file_paths:
   - demo_001.mcap
-  ros_distro: rosbags
+  ros_distro: jazzy
   starting_time:
     nanoseconds_since_epoch: 0
   storage_identifier: mcap

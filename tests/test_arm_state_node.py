@@ -1,7 +1,8 @@
 """A robot moves only when told, from the state it is really in (SPEC 5): node parameters
-have fixed types (a quoted ``"false"`` never means true), the planner refuses joint states
-older than ``joint_state_max_age`` or an arm that is still moving, it accepts best-effort
-``/joint_states`` publishers, and a reader whose QoS cannot match a publisher says so."""
+have fixed types (a quoted ``"false"`` never means true), the planner and teacher_query
+refuse joint states older than ``joint_state_max_age`` or an arm that is still moving,
+the planner accepts best-effort ``/joint_states`` publishers, and a reader whose QoS
+cannot match a publisher says so."""
 
 from __future__ import annotations
 
@@ -141,6 +142,8 @@ def test_plans_only_from_fresh_joint_states_of_an_arm_at_rest(
         ok, msg = client.call("/planner/plan")
         assert not ok, msg
         assert "s old" in msg and "joint_state_max_age=0.25" in msg, msg
+        ok, msg = client.call("/teacher_query/ask")
+        assert not ok and "s old" in msg and "cannot show question" in msg, msg
         # moving at twice the speed the demonstrations left their start with
         v = 2.0 * model.start_speed()
         direction = np.ones(len(names)) / np.sqrt(len(names))
@@ -148,6 +151,8 @@ def test_plans_only_from_fresh_joint_states_of_an_arm_at_rest(
                                                   [0.02]]))
         ok, msg = client.call("/planner/plan")
         assert not ok and "the arm is moving" in msg, msg
+        ok, msg = client.call("/teacher_query/ask")  # no branch is shown on a moving arm
+        assert not ok and "the arm is moving" in msg and "cannot show question" in msg, msg
         streamer.stream(lambda _t: np.concatenate([q0[::-1], [0.02]]))
         ok, msg = client.call("/planner/plan")
         assert ok, msg

@@ -273,13 +273,28 @@ def test_teacher_query_shows_and_records_the_answer(
 
 
 def test_pbd_demo_runs_the_whole_loop(tmp_path: Path) -> None:
+    _run_and_check_demo(tmp_path, [], ROOT / "bags" / "artist", 0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robot", ["ur5", "panda"])
+def test_pbd_demo_runs_the_whole_loop_on_another_arm(tmp_path: Path, robot: str) -> None:
+    _run_and_check_demo(tmp_path, ["--robot", robot], ROOT / "bags" / robot / "artist",
+                        {"ur5": 7, "panda": 13}[robot])
+
+
+def _run_and_check_demo(tmp_path: Path, args: list[str], committed_bags: Path,
+                        offset: int) -> None:
+    """``pbd demo ARGS`` runs the loop on the simulated arm: the demos it records are the
+    committed ones of that arm, the questions are answered as the ground truth says, and
+    the plan executed on the arm is safe, reaches the goal and follows the answer."""
     from pbd_nodes.sim_wam import scripted_answer
 
     out = tmp_path / "demo"
     suite_domain = domain_id_for(os.getpid())
-    domain = 1 + suite_domain % 100  # differs from the module's suite (1..100)
+    domain = 1 + (suite_domain + offset) % 100  # differs from the module's suite (1..100)
     env = {**os.environ, "ROS_DOMAIN_ID": str(domain)}  # watchable from the user's shell
-    run = subprocess.run([sys.executable, "-m", "pbd_nodes.cli", "demo", "-o", str(out)],
+    run = subprocess.run([sys.executable, "-m", "pbd_nodes.cli", "demo", *args, "-o", str(out)],
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stdout + run.stderr
     assert f"ROS_DOMAIN_ID={domain}" in run.stdout
@@ -288,7 +303,7 @@ def test_pbd_demo_runs_the_whole_loop(tmp_path: Path) -> None:
     for bag in iter_demo_dirs(out / "bags"):
         # the arm played what the scripted teacher performs: every recorded sample lies on
         # the committed demonstration (its samples are 1 mrad apart; the sim interpolates)
-        committed = read_demonstration(ROOT / "bags" / "artist" / bag.name).positions
+        committed = read_demonstration(committed_bags / bag.name).positions
         off, _ = cKDTree(committed).query(read_demonstration(bag).positions)
         assert off.max() < 0.005, f"{bag.name}: {off.max():.4f} rad off the committed demo"
     assert (out / "model" / "model.json").is_file()
@@ -301,7 +316,7 @@ def test_pbd_demo_runs_the_whole_loop(tmp_path: Path) -> None:
 
     # the answers are the scripted teacher's (labels of the committed artist bags, which
     # sim_wam's scripted teacher performs with the same seed)
-    truth = json.loads((ROOT / "bags" / "artist" / "ground_truth.json").read_text())
+    truth = json.loads((committed_bags / "ground_truth.json").read_text())
     labels = truth["labels"]
     teacher = SimpleNamespace(name="artist", names=list(labels), labels=list(labels.values()),
                               strategies=truth["strategies"])

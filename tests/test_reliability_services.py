@@ -286,3 +286,20 @@ def test_kill_and_restart_keep_model_answers_and_plan(rig: Rig) -> None:
     assert json.loads((model_dir / "answers.json").read_text()) == answers
     np.testing.assert_array_equal(rig.plan(), planned)
     rig.alive()
+
+
+def test_a_fifo_in_the_bag_directory_is_refused_and_the_learner_keeps_answering(
+        rig: Rig) -> None:
+    fifo_demo = rig.bag_dir / "demo_099"
+    fifo_demo.mkdir()
+    os.mkfifo(fifo_demo / "demo_099.mcap")
+    try:
+        t0 = time.monotonic()
+        ok, msg = rig.call("/learner/learn", 120.0)
+        assert not ok and "demo_099.mcap" in msg and "FIFO" in msg, msg
+        assert time.monotonic() - t0 < 60.0  # refused before opening, not after a hang
+    finally:
+        shutil.rmtree(fifo_demo)
+    ok, msg = rig.call("/learner/learn", 300.0)
+    assert ok, msg
+    rig.alive()

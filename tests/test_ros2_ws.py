@@ -86,6 +86,52 @@ def test_launch_file_names_installed_executables() -> None:
     assert all(f'"{n}"' in setup for n in NODES)
 
 
+def test_launch_parameters_are_parameters_of_their_nodes(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every parameter the launch file passes a node is one that node declares (a typo
+    would be a start-up refusal), from a declared launch argument, and the arm's
+    arguments reach sim_wam and the learner. The launch file runs against stand-ins of
+    the launch packages (PyPI has none)."""
+    import importlib.util
+    import types
+
+    pytest.importorskip("rclpy")
+    from pbd_nodes.learner import LearnerNode
+    from pbd_nodes.planner import PlannerNode
+    from pbd_nodes.recorder import Recorder
+    from pbd_nodes.sim_wam import SimWam
+    from pbd_nodes.teacher_query import TeacherQuery
+
+    stand_ins = {
+        "launch": {"LaunchDescription": list},
+        "launch.actions": {"DeclareLaunchArgument": lambda name, **_kw: ("argument", name)},
+        "launch.substitutions": {"LaunchConfiguration": lambda name: ("configuration", name)},
+        "launch_ros": {},
+        "launch_ros.actions": {"Node": lambda **kw: ("node", kw)},
+    }
+    for name, attrs in stand_ins.items():
+        monkeypatch.setitem(sys.modules, name, types.SimpleNamespace(**attrs))
+    spec = importlib.util.spec_from_file_location("pbd_launch", PKG / "launch" / "pbd.launch.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    entries = module.generate_launch_description()
+    arguments = {name for kind, name in entries if kind == "argument"}
+    nodes = {kw["executable"]: kw for kind, kw in entries if kind == "node"}
+    classes = {"sim_wam": SimWam, "recorder": Recorder, "learner": LearnerNode,
+               "planner": PlannerNode, "teacher_query": TeacherQuery}
+    assert set(nodes) == set(classes)
+    for executable, kw in nodes.items():
+        declared = {p.name for p in classes[executable].PARAMS}
+        passed = {k: v for d in kw.get("parameters", []) for k, v in d.items()}
+        assert set(passed) <= declared, (executable, set(passed) - declared)
+        for value in passed.values():
+            assert value[0] == "configuration" and value[1] in arguments, (executable, value)
+    for executable in ("sim_wam", "learner"):
+        passed = {k for d in nodes[executable]["parameters"] for k in d}
+        assert {"robot", "base_link", "tip_link"} <= passed, executable
+
+
 def readme_colcon_commands() -> str:
     """The shell block under README's "Build with colcon" heading."""
     text = (ROOT / "README.md").read_text()

@@ -33,6 +33,12 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _is_number_list(text: str) -> bool:
+    """Whether ``text`` is meant as a list of numbers: it is one (``-inf,0``), or it starts
+    as a negative number does (``-0.1,...``, ``-.5``), whatever follows: that the rest are
+    numbers is the option's to say, so ``-0.1,abc`` is refused for what it is and not as
+    a missing value."""
+    if len(text) > 1 and text[0] == "-" and (text[1].isdigit() or text[1] == "."):
+        return True
     parts = [v for v in text.split(",") if v.strip()]
     try:
         [float(v) for v in parts]
@@ -41,16 +47,19 @@ def _is_number_list(text: str) -> bool:
     return bool(parts)
 
 
-def join_vector_values(argv: Sequence[str]) -> list[str]:
+def join_vector_values(argv: Sequence[str], options: Sequence[str] = VECTOR_OPTIONS
+                       ) -> list[str]:
     """``--start -0.12,0.3`` as ``--start=-0.12,0.3``: argparse takes a value that starts
-    with a minus for an option unless it is attached with ``=``."""
+    with a minus for an option unless it is attached with ``=``. ``options``: every long
+    option of the command line, so that the prefix argparse accepts for a vector option
+    (``--task`` for ``--task-frame``) is joined too."""
     out: list[str] = []
     i = 0
     while i < len(argv):
         arg = argv[i]
         if arg == "--":
             return out + list(argv[i:])
-        if arg in VECTOR_OPTIONS and i + 1 < len(argv) and argv[i + 1].startswith("-") \
+        if _vector_option(arg, options) and i + 1 < len(argv) and argv[i + 1].startswith("-") \
                 and _is_number_list(argv[i + 1]):
             out.append(f"{arg}={argv[i + 1]}")
             i += 2
@@ -58,6 +67,28 @@ def join_vector_values(argv: Sequence[str]) -> list[str]:
         out.append(arg)
         i += 1
     return out
+
+
+def _vector_option(arg: str, options: Sequence[str]) -> bool:
+    """Whether ``arg`` names a vector option, whole or as a prefix of only vector options
+    (the abbreviation argparse accepts)."""
+    if arg in VECTOR_OPTIONS:
+        return True
+    if not arg.startswith("--") or len(arg) < 3:
+        return False
+    hits = {o for o in options if o.startswith(arg)}
+    return bool(hits) and hits <= set(VECTOR_OPTIONS)
+
+
+def long_options(parser: argparse.ArgumentParser) -> list[str]:
+    """Every ``--option`` of ``parser`` and its subcommands."""
+    out: list[str] = []
+    for action in parser._actions:
+        out.extend(o for o in action.option_strings if o.startswith("--"))
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                out.extend(long_options(sub))
+    return sorted(set(out))
 
 
 def _parse_vector(text: str, what: str) -> list[float]:
@@ -345,7 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     start.add_argument("--start-from-demo", metavar="NAME",
                        help="start at this demo's start (with --task-frame: that start "
                        "relative to the rig, where the rig is now)")
-    start.add_argument("--start", metavar="q1,...,q7", help="start configuration (rad)")
+    start.add_argument("--start", metavar="q1,...,qN",
+                       help="start configuration (rad, one value per joint of the robot)")
     p.add_argument("-o", "--output", required=True, help="plan bag directory to write")
     p.add_argument("--branch", action="append", metavar="QID=a|b", help="branch for one plan")
     p.add_argument("--task-frame", metavar="x,y,z,qx,qy,qz,qw",
@@ -404,7 +436,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return int(evaluate_main(argv[1:]))
     parser = build_parser()
-    args = parser.parse_args(join_vector_values(argv))
+    args = parser.parse_args(join_vector_values(argv, long_options(parser)))
     try:
         return int(args.func(args))
     except (PbdError, OSError) as exc:

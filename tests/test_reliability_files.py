@@ -590,7 +590,11 @@ def test_negative_first_values_and_one_line_argument_errors(model: Path, tmp_pat
                 str(tmp_path / "q")), "learned in the base frame")
     refused(pbd("plan", str(model)), "pbd plan", "-o/--output", "--help")
     refused(pbd("learn", "x", "-o", "y", "--robot", "kuka"), "invalid choice: 'kuka'")
-    refused(pbd("plan", str(model), "--start", "-0.1,abc", "-o", str(tmp_path / "q")))
+    refused(pbd("plan", str(model), "--start", "-0.1,abc", "-o", str(tmp_path / "q")),
+            "--start: expected comma-separated numbers, got '-0.1,abc'")
+    # the abbreviation argparse accepts takes a negative first value as well
+    refused(pbd("plan", str(model), "--task", "-0.1,0,0,0,0,0,1", "-o", str(tmp_path / "q")),
+            "learned in the base frame")
 
 
 @pytest.mark.slow

@@ -158,11 +158,11 @@ def test_plan_for_an_unseen_placement_stays_in_the_corridors(suite: RigSuite) ->
 
     graph = suite.client.inbox(MarkerArray, "/pbd/neighbor_graph")
     tf_static = suite.client.inbox(TFMessage, "/tf_static")
-    suite.set_param("learner", "tool_symmetry", "axial")
+    # the wand's roll about its axis was not turned with the rig: the learner infers it
     ok, msg = suite.call("/learner/learn", 180.0)
-    assert ok and "tool symmetry: axial (as given)" in msg, msg
+    assert ok and "tool symmetry: axial (inferred" in msg, msg
     model = TaskModel.load(suite.bag_dir / "model")
-    assert model.in_task_frame and model.config.tool_symmetry == "axial"
+    assert model.in_task_frame and model.tool_symmetry == "axial"
     markers = graph.wait(timeout=10.0)
     assert markers is not None
     demos = [m for m in markers.markers if m.ns == "demos"]

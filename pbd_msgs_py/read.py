@@ -1,7 +1,7 @@
 """Reading rosbag2 bags (MCAP, and sqlite3 through rosbags) into pbd's types: a bag
 directory scanned from its own MCAP records (`pbd_msgs_py.scan`) with ``metadata.yaml``
 checked against them (`pbd_msgs_py.bag_metadata`), demonstrations (stray messages skipped
-by `pbd_core.demonstration.select_samples`), task frames, plans, and the demo bags of a
+by `pbd_core.samples.select_samples`), task frames, plans, and the demo bags of a
 directory."""
 
 from __future__ import annotations
@@ -15,9 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from pbd_core.demonstration import Demonstration, select_samples
+from pbd_core.demonstration import Demonstration
 from pbd_core.errors import BagError, PbdError
 from pbd_core.files import kind_of, stat_regular
+from pbd_core.samples import select_samples
 from pbd_msgs_py import convert
 from pbd_msgs_py.bag_metadata import MCAP_SUFFIXES, METADATA, compare, mcap_entries, read_metadata
 from pbd_msgs_py.convert import (
@@ -206,11 +207,11 @@ def read_demonstration(
     receive time when every header stamp is zero. Joints are mapped by name in each
     message; ``joint_names`` selects and orders them (default: the joints of the most
     frequent joint-name set, extra ones such as fingers included, see
-    `pbd_core.demonstration.default_joints`).
+    `pbd_core.samples.default_joints`).
 
     A recording survives stray messages: which messages are skipped, and which are too
     many to skip (a :class:`BagError` naming the first bad one), is the policy of
-    `pbd_core.demonstration.select_samples`. The rest is validated and repaired by
+    `pbd_core.samples.select_samples`. The rest is validated and repaired by
     :meth:`Demonstration.from_samples` (``reorder`` is passed on).
     """
     p = Path(path)

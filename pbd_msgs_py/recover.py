@@ -129,6 +129,22 @@ def _rewrite(p: Path, bag: ScannedBag, problems: list[str],
     return counts
 
 
+def _scan_dir(path: str | Path) -> tuple[Path, ScannedBag, list[str]]:
+    """The bag directory ``path``, its scan and the damage found per MCAP file."""
+    p = Path(path)
+    if not p.is_dir():
+        raise BagError(p, "not a rosbag2 directory" if os.path.lexists(p)
+                       else "does not exist")
+    bag = scan_bag(p)
+    return p, bag, [f"{f.name}: {scan.summary}" for f, scan in bag.scans if scan.summary]
+
+
+def _messages(bag: ScannedBag) -> list[tuple[str, int, bytes]]:
+    """Every message of a scanned bag as ``(topic, log time, raw bytes)``, sorted."""
+    return sorted((scan.channels[c][0], ts, bytes(raw))
+                  for _, scan in bag.scans for c, ts, raw in scan.messages)
+
+
 def rechunk_bag(path: str | Path) -> dict[str, int]:
     """Rewrite an intact rosbag2 MCAP directory with the chunks pbd writes today (at most
     0.5 s or 256 KiB of records, each with its CRCs), so that one damaged byte costs at
@@ -136,22 +152,14 @@ def rechunk_bag(path: str | Path) -> dict[str, int]:
     Every message is written back byte for byte, in log-time order, on its own channel and
     QoS; the result is checked to read back the same before it replaces the original.
     Returns the message count per topic. A damaged bag is refused (`recover_bag` it)."""
-    p = Path(path)
-    if not p.is_dir():
-        raise BagError(p, "not a rosbag2 directory" if os.path.lexists(p)
-                       else "does not exist")
-    bag = scan_bag(p)
-    problems = [f"{f.name}: {scan.summary}" for f, scan in bag.scans if scan.summary]
+    p, bag, problems = _scan_dir(path)
     if problems or bag.notes:
         raise BagError(p, f"{'; '.join(problems + bag.notes)}; recover it first (pbd recover)")
     if len(bag.scans) != 1 or bag.scans[0][0] == p:
         raise BagError(p, "rechunking takes a bag of one MCAP file")
-    before = sorted((scan.channels[c][0], ts, bytes(raw))
-                    for _, scan in bag.scans for c, ts, raw in scan.messages)
+    before = _messages(bag)
     counts = _rewrite(p, bag, problems, lambda: None)
-    after = scan_bag(p)
-    if sorted((scan.channels[c][0], ts, bytes(raw))
-              for _, scan in after.scans for c, ts, raw in scan.messages) != before:
+    if _messages(scan_bag(p)) != before:
         raise BagError(p, "the rechunked bag holds other messages than the original")
     return counts
 
@@ -170,12 +178,7 @@ def recover_bag(path: str | Path) -> RecoveryReport:
     temporary directory and moved in only when complete, so a failure (disk full, ...)
     leaves the bag as it was and raises :class:`BagError`.
     """
-    p = Path(path)
-    if not p.is_dir():
-        raise BagError(p, "not a rosbag2 directory" if os.path.lexists(p)
-                       else "does not exist")
-    bag = scan_bag(p)
-    problems = [f"{f.name}: {scan.summary}" for f, scan in bag.scans if scan.summary]
+    p, bag, problems = _scan_dir(path)
     if not problems and not bag.notes:
         return RecoveryReport(p, bag.counts(), (), False)
     if any(f == p for f, _ in bag.scans):

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 from nav_msgs.msg import Path as PathMsg
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from std_msgs.msg import String
@@ -136,8 +135,8 @@ class PlannerNode(PbdNode):
                                    model.robot.base_link)
         self.path_pub.publish(path)
         self.traj_pub.publish(traj)
-        length = float(np.sum(np.linalg.norm(np.diff(result.tool_positions, axis=0), axis=1)))
-        text = (f"planned {len(Q)} poses, {result.duration:.2f} s, tool path {length:.3f} m, "
+        text = (f"planned {len(Q)} poses, {result.duration:.2f} s, tool path "
+                f"{result.tool_path_length:.3f} m, "
                 "reached the goal"
                 + (f"; {alignment_text(result.aligned_start)}" if result.aligned_start
                    else "")

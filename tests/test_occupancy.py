@@ -271,18 +271,18 @@ def test_band_distance_is_the_exact_distance_transform_within_its_cap(cap: int) 
     with ``need`` they are exact on the needed voxels."""
     from scipy import ndimage
 
-    from pbd_core.occupancy import _band_sq_dist
+    from pbd_core.distance_transform import band_sq_dist
 
     rng = np.random.default_rng(cap)
     features = rng.uniform(size=(23, 41, 37)) < 0.002
     features[5, 7, 3] = True
     exact = ndimage.distance_transform_edt(~features) ** 2
-    got = _band_sq_dist(features, cap).astype(float)
+    got = band_sq_dist(features, cap).astype(float)
     near = exact <= cap + 1e-9
     np.testing.assert_array_equal(got[near], np.rint(exact[near]))
     assert np.all(got[~near] > cap)
     need = rng.uniform(size=features.shape) < 0.3
-    got = _band_sq_dist(features, cap, need=need).astype(float)
+    got = band_sq_dist(features, cap, need=need).astype(float)
     sel = need & near
     np.testing.assert_array_equal(got[sel], np.rint(exact[sel]))
     assert np.all(got[need & ~near] > cap)

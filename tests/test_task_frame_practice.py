@@ -175,6 +175,7 @@ def test_a_rolled_start_is_turned_back_when_the_whole_tool_frame_is_held(
         model.plan(tilted, task_frame=T)
 
 
+@pytest.mark.slow
 def test_placements_well_outside_the_demonstrated_ones_are_refused_saying_how_far(
     wand: SimpleNamespace,
 ) -> None:
@@ -194,6 +195,7 @@ def test_placements_well_outside_the_demonstrated_ones_are_refused_saying_how_fa
     assert model.outside_placements(inside) == ""
 
 
+@pytest.mark.slow
 def test_start_from_demo_is_that_start_relative_to_the_rig_where_it_is_now(
     wand: SimpleNamespace, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -222,6 +224,7 @@ def test_start_from_demo_is_that_start_relative_to_the_rig_where_it_is_now(
     assert "outside the demonstrated start region" in err and "--start-from-demo NAME" in err
 
 
+@pytest.mark.slow
 def test_negative_values_need_no_equals_sign(
     wand: SimpleNamespace, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

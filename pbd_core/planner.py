@@ -22,6 +22,7 @@ import numpy as np
 from scipy.optimize import nnls
 
 from pbd_core.consensus import local_consensus
+from pbd_core.detours import find_detours
 from pbd_core.errors import IKError, PlanningError, StartRegionError
 from pbd_core.neighbor_graph import NeighborGraph
 from pbd_core.occupancy import NearestSafeVoxelField, OccupancyGrid
@@ -616,6 +617,8 @@ def _plan(
         corrections += _approach_goal(
             ctx, robot, grid, sdf, nbrs, points, configs, history, speeds, lower, upper, ik_seed
         )
+        _put_back_on_consensus(ctx, robot, grid, walker.usable, points, configs, history,
+                               speeds)
     return _assemble(ctx, robot, points, configs, history, speeds, reached, reason, corrections,
                      usable=walker.usable if reached else None)
 
@@ -802,6 +805,30 @@ def _approach_goal(
         history.append(ends.copy())
         speeds.append(float(w @ ctx.speed[ends]))
     return corrections
+
+
+def _put_back_on_consensus(
+    ctx: PlannerContext,
+    robot: Robot,
+    grid: OccupancyGrid | None,
+    usable: np.ndarray,
+    points: list[np.ndarray],
+    configs: list[np.ndarray],
+    history: list[np.ndarray],
+    speeds: list[float],
+) -> None:
+    """Replace, in place, the stretches of a finished walk that follow one
+    demonstration's detour away from the others by safe poses along their consensus
+    (`pbd_core.detours`)."""
+    Q = np.asarray(configs, dtype=np.float64)
+    found = find_detours(ctx, robot, grid, usable, Q, history)
+    for d in reversed(found):  # from the end, so that earlier indices stay valid
+        new_points = (list(d.configurations) if ctx.space == "joint"
+                      else list(np.asarray(robot.tool_positions(d.configurations))))
+        points[d.start + 1:d.stop] = [np.asarray(p, dtype=np.float64) for p in new_points]
+        configs[d.start + 1:d.stop] = [q.copy() for q in d.configurations]
+        history[d.start + 1:d.stop] = [h.copy() for h in d.neighbors]
+        speeds[d.start + 1:d.stop] = [float(v) for v in d.speeds]
 
 
 def _assemble(

@@ -1,0 +1,238 @@
+"""Walks that leave the demonstrations' consensus with one demonstration, put back on it.
+
+Alg 6.1 places each pose from its few neighbours, nearest first (sec. 6.2). Where one
+demonstration leaves the others for a detour or a correction (a person's hand-guided
+demos do so by 1-5 cm) and the walk is following that demonstration, its neighbours are
+that demonstration's own points: the others lie centimetres away in the tool space and
+farther in the joint space (their null-space postures differ), so the walk reproduces the
+detour. Here the finished walk is compared, pose by pose, with where the other
+demonstrations of the strategy agree (`consensus_of_all`: every usable demonstration's
+tool path, not only those the walk's neighbours link to); a stretch where the walk lies
+more than `DETOUR_MIN` from that consensus is replaced by poses that follow the
+consensus (IK, the orientation and posture blended between the stretch's ends), kept
+only when every new pose and segment passes the occupancy-grid checks of sec. 6.3. The
+rest of the plan is untouched.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pbd_core.consensus import CONSENSUS_REACH
+from pbd_core.occupancy import OccupancyGrid
+from pbd_core.planner_context import PlannerContext
+from pbd_core.protocols import Robot
+
+DETOUR_MIN = 0.01
+"""Distance (m) of the walk's tool point from the consensus of the other demonstrations
+beyond which the walk is following one demonstration's detour: more than the slow drift
+between a person's demos (3-8 mm), less than their detours and corrections (1-5 cm)."""
+DETOUR_JOIN = 0.003
+"""Distance (m) from the consensus within which the walk is back on it: the stretch
+replaced lies between two such poses."""
+SWITCH_REACH = 0.003
+"""Largest distance (m) of the walk's tool point from another demonstration's tool path
+where the walk may switch onto it: the occupancy grid around the tool is a tube of the
+tool's radius plus a voxel about each demonstration, and the switch must stay inside."""
+DETOUR_REACH = 0.06
+"""Tool-space radius (m) within which a demonstration lends its nearest point to the
+consensus of `consensus_of_all` (the largest detours of a person's demos, 5 cm)."""
+DETOUR_MIN_POSES = 3
+"""Shortest run of poses off the consensus that is taken for a detour."""
+DETOUR_MAX_SHARE = 0.5
+"""Largest share of the walk a replacement may take (a walk that is mostly off the
+consensus is another strategy, not a detour)."""
+
+
+@dataclass(frozen=True)
+class AllConsensus:
+    """Per walk pose: where the usable demonstrations agree (``centre`` (n, 3), NaN where
+    fewer than two do), how many agree (``support``), and the graph point of each demo
+    that counts (``points`` (n, demos), -1 where it does not)."""
+
+    centre: np.ndarray
+    support: np.ndarray
+    points: np.ndarray
+
+
+def consensus_of_all(ctx: PlannerContext, usable: np.ndarray, X: np.ndarray) -> AllConsensus:
+    """For each walk tool point ``X[k]``: the nearest usable tool point of every
+    demonstration within `DETOUR_REACH`, never behind that demo's progress, combined by
+    Tukey's biweight (`CONSENSUS_REACH`) started at their median. A demo's point counts
+    when it is an inlier; the centre is NaN unless at least two demos and a majority of
+    those near agree."""
+    n, nd = len(X), ctx.n_demos
+    tp = ctx.tool_positions
+    index = ctx.index
+    hops = ctx.hops
+    match = np.full((n, nd), -1, dtype=np.int64)
+    for j in range(nd):
+        ids = np.arange(ctx.first[j], ctx.last[j] + 1)
+        ids = ids[usable[ids]]
+        if ids.size == 0:
+            continue
+        kk = min(8, ids.size)
+        dist, nn = cKDTree(tp[ids]).query(X, k=kk, distance_upper_bound=DETOUR_REACH)
+        found = np.asarray(dist).reshape(n, kk) < np.inf
+        cand = ids[np.where(found, np.asarray(nn).reshape(n, kk), 0)]
+        cand_idx = np.where(found, index[cand], -1).tolist()
+        cand = cand.tolist()
+        column = match[:, j]
+        progress = -1
+        for k in range(n):  # nearest first, never behind the demo's progress
+            for c, i in zip(cand[k], cand_idx[k], strict=True):
+                if i >= 0 and i >= progress - hops:
+                    column[k] = c
+                    progress = max(progress, i)
+                    break
+    present = match >= 0
+    T = tp[np.maximum(match, 0)]
+    have = present.sum(axis=1)
+    with warnings.catch_warnings():  # a pose no demo is near has an all-NaN row
+        warnings.simplefilter("ignore", RuntimeWarning)
+        c = np.nanmedian(np.where(present[..., None], T, np.nan), axis=1)
+    c = np.where(np.isfinite(c), c, X)
+    w = present.astype(np.float64)
+    for _ in range(4):
+        d2 = np.sum((T - c[:, None]) ** 2, axis=2)
+        w = np.where(present, np.clip(1.0 - d2 / CONSENSUS_REACH**2, 0.0, 1.0) ** 2, 0.0)
+        tot = w.sum(axis=1)
+        ok = tot > 1e-9
+        c[ok] = np.einsum("kj,kjd->kd", w[ok], T[ok]) / tot[ok, None]
+    inl = w > 0.0
+    support = inl.sum(axis=1)
+    agreed = (have >= 2) & (support >= 2) & (2 * support > have)
+    centre = np.where(agreed[:, None], c, np.nan)
+    support = np.where(agreed, support, 0)
+    points = np.where(agreed[:, None] & inl, match, -1)
+    return AllConsensus(centre, support, points)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """``[(start, stop), ...]`` of the runs of True in ``mask`` (stop exclusive)."""
+    d = np.diff(np.r_[0, mask.astype(np.int8), 0])
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(),
+                    strict=True))
+
+
+@dataclass(frozen=True)
+class Detour:
+    """A stretch ``[start, stop]`` of the walk (both ends kept) and the poses that replace
+    the poses strictly between them, with their neighbours (graph points) and speeds."""
+
+    start: int
+    stop: int
+    configurations: np.ndarray
+    neighbors: list[np.ndarray]
+    speeds: np.ndarray
+
+
+def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
+                 usable: np.ndarray, Q: np.ndarray,
+                 history: Sequence[np.ndarray]) -> list[Detour]:
+    """The stretches of the walk ``Q`` (its neighbours per pose: ``history``) that follow
+    one demonstration off the others' consensus, each with the recorded poses of the
+    agreeing demonstration nearest the consensus that replace it (see the module). A
+    stretch where two or more demonstrations lend the walk its neighbours is theirs in
+    common (another way of doing the task, before a question separates it), not a
+    detour."""
+    n = len(Q)
+    if n < 2 * DETOUR_MIN_POSES + 2:
+        return []
+    X = np.asarray(robot.tool_positions(Q), dtype=np.float64)
+    agree = consensus_of_all(ctx, usable, X)
+    off = np.linalg.norm(X - agree.centre, axis=1)
+    known = np.isfinite(off)
+    far = known & (off > DETOUR_MIN)
+    near = known & (off <= DETOUR_JOIN)
+    out: list[Detour] = []
+    for a, b in _runs(far):
+        if b - a < DETOUR_MIN_POSES or a == 0 or b >= n:  # it has to leave and come back
+            continue
+        lo, hi = a - 1, b
+        while lo > 0 and not near[lo] and known[lo]:
+            lo -= 1
+        while hi < n - 1 and not near[hi] and known[hi]:
+            hi += 1
+        if not (near[lo] and near[hi]) or hi - lo > DETOUR_MAX_SHARE * n:
+            continue
+        if out and lo <= out[-1].stop:
+            continue
+        lenders = np.zeros(ctx.n_demos)
+        for h in history[a:b]:
+            lenders[np.unique(ctx.demo[h])] += 1.0
+        if np.count_nonzero(lenders >= 0.5 * (b - a)) >= 2:
+            continue
+        detour = _along_agreeing_demo(ctx, robot, grid, usable, agree, Q, X, lo, hi, a, b)
+        if detour is not None:
+            out.append(detour)
+    return out
+
+
+def _along_agreeing_demo(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
+                         usable: np.ndarray, agree: AllConsensus, Q: np.ndarray,
+                         X: np.ndarray, lo: int, hi: int, a: int, b: int) -> Detour | None:
+    """The stretch ``lo..hi`` of the walk (off the consensus on ``a..b-1``) replaced by the
+    recorded poses of the agreeing demonstration nearest the consensus over it, switched
+    onto where the walk passes within `SWITCH_REACH` of it before ``a`` and switched off
+    after ``b``, each switch a checked segment; None when no demonstration allows it."""
+    centres = agree.centre[a:b]
+    counted = agree.points[a:b]
+    order = []
+    for j in range(ctx.n_demos):
+        mine = counted[:, j] >= 0
+        if mine.mean() < 0.9:
+            continue
+        d = np.linalg.norm(ctx.tool_positions[counted[mine, j]] - centres[mine], axis=1)
+        order.append((float(np.mean(d)), j))
+    for _, j in sorted(order):
+        ids = np.arange(ctx.first[j], ctx.last[j] + 1)
+        ids = ids[usable[ids]]
+        if ids.size < 2:
+            continue
+        tree = cKDTree(ctx.tool_positions[ids])
+        dist, nn = tree.query(X)
+        cand_in = [k for k in range(a - 1, 0, -1) if dist[k] <= SWITCH_REACH]
+        cand_out = [k for k in range(b, len(X) - 1) if dist[k] <= SWITCH_REACH]
+        switch = _switches(ctx, robot, grid, Q, ids, nn, 0, cand_in, cand_out)
+        if switch is None:
+            continue
+        k_in, i_in, k_out, i_out = switch
+        pts = ids[i_in:i_out + 1]
+        neighbors = []
+        for p in pts.tolist():
+            k = int(np.clip(np.argmin(np.linalg.norm(X[k_in:k_out + 1] - ctx.tool_positions[p],
+                                                     axis=1)) + k_in, a, b - 1))
+            others = agree.points[k]
+            neighbors.append(np.unique(np.r_[p, others[others >= 0]]))
+        return Detour(k_in, k_out, ctx.configurations[pts].copy(), neighbors,
+                      ctx.speed[pts].astype(np.float64))
+    return None
+
+
+def _switches(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None, Q: np.ndarray,
+              ids: np.ndarray, nn: np.ndarray, lo: int, cand_in: list[int],
+              cand_out: list[int]) -> tuple[int, int, int, int] | None:
+    """The walk poses where the switch onto and off a demonstration (its usable points
+    ``ids``, the nearest of each walk pose ``nn``) are made: the latest before the detour
+    and the earliest after it whose switching segments pass the grid checks, with the
+    demonstration's points there ``(k_in, i_in, k_out, i_out)``, ``i_in < i_out``."""
+
+    def safe(qa: np.ndarray, qb: np.ndarray) -> bool:
+        return grid is None or bool(grid.segment_safe(robot, qa[None], qb[None])[0])
+
+    for k_in in cand_in:
+        i_in = int(nn[k_in - lo])
+        if not safe(Q[k_in], ctx.configurations[ids[i_in]]):
+            continue
+        for k_out in cand_out:
+            i_out = int(nn[k_out - lo])
+            if i_out > i_in and safe(ctx.configurations[ids[i_out]], Q[k_out]):
+                return k_in, i_in, k_out, i_out
+        return None
+    return None

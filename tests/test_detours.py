@@ -1,0 +1,83 @@
+"""A plan follows where the demonstrations of its strategy agree, not one demonstration's
+detour (`pbd_core.detours`): on the novice artist bags, demo_000 leaves the other two
+left demonstrations for a 4 cm detour and comes back; a plan from its start follows the
+other two there, stays in the known-safe space and reaches the goal."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pbd_core import metrics
+from pbd_core.detours import DETOUR_MIN
+from pbd_core.model import Learner, TaskModel
+from pbd_msgs_py.read import iter_demo_dirs, read_demonstration
+
+BAGS = Path(__file__).resolve().parents[1] / "bags"
+
+
+@pytest.fixture(scope="module")
+def artist() -> tuple[TaskModel, dict[str, str]]:
+    d = BAGS / "novice" / "artist"
+    labels = json.loads((d / "ground_truth.json").read_text())["labels"]
+    return Learner(seed=0).fit([read_demonstration(p) for p in iter_demo_dirs(d)]), labels
+
+
+def _distance_to(model: TaskModel, X: np.ndarray, demos: list[int]) -> np.ndarray:
+    """Per point of ``X``, the distance (m) to the nearest tool point of ``demos``."""
+    tools = np.concatenate([model.trajectories[i].tool_positions for i in demos])
+    return cKDTree(tools).query(X)[0]
+
+
+def test_a_plan_from_a_demo_with_a_detour_follows_the_other_demos(
+        artist: tuple[TaskModel, dict[str, str]]) -> None:
+    model, labels = artist
+    names = model.demo_names
+    left = [i for i, n in enumerate(names) if labels[n] == "left"]
+    own, others = left[0], left[1:]
+    assert names[own] == "demo_000" and len(others) == 2
+    # the detour: demo_000 lies 3 cm and more from both other left demos for a stretch
+    own_tool = model.trajectories[own].tool_positions
+    assert _distance_to(model, own_tool, others).max() > 0.03
+    q = model.questions[0]
+    branch = "a" if own in q.bifurcation.partition_a else "b"
+    plan = model.plan(model.trajectories[own].configurations[0], branches={q.id: branch})
+    assert plan.reached_goal
+    poses, segments = model.grid.path_safe(model.robot, plan.configurations)
+    assert poses.all() and segments.all()
+    X = plan.tool_positions
+    assert _distance_to(model, X, others).max() < DETOUR_MIN, "the plan took the detour"
+    # and it is shorter than the demonstration it started from, which took it
+    assert plan.tool_path_length < 0.9 * float(np.sum(np.linalg.norm(
+        np.diff(own_tool, axis=0), axis=1)))
+
+
+def test_a_walk_that_follows_an_agreeing_group_is_kept() -> None:
+    """Where two demonstrations do the task their own way, away from the majority (the
+    teacher9 A2 pair, before a question separates them), the plan keeps to them: a walk
+    that two or more demonstrations lend their neighbours to is not a detour."""
+    d = BAGS / "teacher9"
+    labels = json.loads((d / "ground_truth.json").read_text())["labels"]
+    model = Learner(seed=0).fit([read_demonstration(p) for p in iter_demo_dirs(d)])
+    names = model.demo_names
+    pair = [i for i, n in enumerate(names) if labels[n] == "A2"]
+    assert len(pair) == 2 and len(names) > 2 * len(pair)
+    own = pair[0]
+    branches = {}
+    for q in model.questions:
+        b = q.bifurcation
+        if own in b.partition_a or own in b.partition_b:
+            branches[q.id] = "a" if own in b.partition_a else "b"
+    plan = model.plan(model.trajectories[own].configurations[0], branches=branches)
+    assert plan.reached_goal
+    X = plan.tool_positions
+    assert _distance_to(model, X, pair).max() < 0.005
+    # and smoother than either of them (put onto the majority's path, it would turn twice
+    # more: 12.9 1/m against their 8.6 and 8.9)
+    kappa = metrics.path_metrics(X)["curvature"]["mean"]
+    assert all(kappa < metrics.path_metrics(model.trajectories[i].tool_positions)
+               ["curvature"]["mean"] for i in pair), kappa

@@ -8,10 +8,13 @@ farther in the joint space (their null-space postures differ), so the walk repro
 detour. Here the finished walk is compared, pose by pose, with where the other
 demonstrations of the strategy agree (`consensus_of_all`: every usable demonstration's
 tool path, not only those the walk's neighbours link to); a stretch where the walk lies
-more than `DETOUR_MIN` from that consensus is replaced by poses that follow the
-consensus (IK, the orientation and posture blended between the stretch's ends), kept
-only when every new pose and segment passes the occupancy-grid checks of sec. 6.3. The
-rest of the plan is untouched.
+more than `DETOUR_MIN` from that consensus, and comes back to it, is replaced by the
+recorded poses of the agreeing demonstration nearest the consensus. The known-safe space
+around the tool is a tube of the tool's radius about each demonstration (a point between
+two demonstrations a few millimetres apart is unknown space), so the plan switches onto
+that demonstration, and off it, only where the walk passes within `SWITCH_REACH` of it,
+each switch a segment that passes the occupancy-grid checks of sec. 6.3. The rest of the
+plan is untouched, and so is a plan in a task frame.
 """
 
 from __future__ import annotations
@@ -142,7 +145,8 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
     common (another way of doing the task, before a question separates it), not a
     detour."""
     n = len(Q)
-    if n < 2 * DETOUR_MIN_POSES + 2:
+    if n < 2 * DETOUR_MIN_POSES + 2 or robot.task_frame is not None:
+        # (in a task frame the recorded poses are those of the rig where it stood then)
         return []
     X = np.asarray(robot.tool_positions(Q), dtype=np.float64)
     agree = consensus_of_all(ctx, usable, X)

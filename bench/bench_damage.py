@@ -3,9 +3,8 @@
 Styles (the same 20 s, 500 Hz, 7-joint demonstration):
 
 - ``pbd``: `write_demonstration` (chunks of at most 0.5 s / 256 KiB, zstd blocks every
-  8 KiB, chunk CRC and segment CRCs);
-- ``recorder``: the recorder's writer (`use_checked_zstd`, a chunk closed every 0.5 s by
-  rosbags, no segment CRCs);
+  8 KiB, chunk CRC and segment CRCs); the recorder node writes the same way
+  (`pbd_msgs_py.write.write_message`);
 - ``before``: the baseline, as pbd wrote bags before: rosbags' 1 MiB chunks, one zstd
   block per 128 KiB, frame checksum only.
 
@@ -109,7 +108,6 @@ def main(argv: list[str] | None = None) -> int:
                                                            P.checksum_flag: 1})
         bags = {
             "pbd": write_demonstration(demo, work / "pbd"),
-            "recorder": recorder_style_bag(work / "recorder", stored, every=250),
             "before": recorder_style_bag(work / "before", stored, every=None,
                                          compressor=before),
         }

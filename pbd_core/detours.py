@@ -148,6 +148,12 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
     if n < 2 * DETOUR_MIN_POSES + 2 or robot.task_frame is not None:
         # (in a task frame the recorded poses are those of the rig where it stood then)
         return []
+    # a walk that follows one demonstration alone has that one's neighbours only: where no
+    # stretch of it does, there is nothing to look for (and the consensus is not built)
+    demo = ctx.demo
+    alone = np.array([h.size > 0 and demo[h].min() == demo[h].max() for h in history])
+    if not any(b - a >= DETOUR_MIN_POSES for a, b in _runs(alone)):
+        return []
     X = np.asarray(robot.tool_positions(Q), dtype=np.float64)
     agree = consensus_of_all(ctx, usable, X)
     off = np.linalg.norm(X - agree.centre, axis=1)

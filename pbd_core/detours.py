@@ -214,6 +214,13 @@ def _along_agreeing_demo(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid 
             continue
         k_in, i_in, k_out, i_out = switch
         pts = ids[i_in:i_out + 1]
+        if grid is not None:  # the recorded poses, and every step between them (a
+            # retrace the walk skips leaves two recorded poses next to each other)
+            full = np.concatenate([Q[k_in:k_in + 1], ctx.configurations[pts],
+                                   Q[k_out:k_out + 1]])
+            if not (grid.poses_safe(robot, full).all()
+                    and grid.segment_safe(robot, full[:-1], full[1:]).all()):
+                continue
         neighbors = []
         for p in pts.tolist():
             k = int(np.clip(np.argmin(np.linalg.norm(X[k_in:k_out + 1] - ctx.tool_positions[p],

@@ -6,6 +6,7 @@ to the joints."""
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -90,21 +91,7 @@ def local_consensus(
     T = _cross_section(ctx, np.maximum(match, 0), walk_tool)
     ramp = _ramp(present, CONSENSUS_RAMP)
     Tz = np.where(present[..., None], T, 0.0)
-    import warnings
-
-    with warnings.catch_warnings():  # a step with no candidate has an all-NaN row
-        warnings.simplefilter("ignore", RuntimeWarning)
-        centre = np.nanmedian(np.where(present[..., None], T, np.nan), axis=1)
-    empty = ~present.any(axis=1)
-    centre[empty] = walk_tool[empty]
-    w = ramp
-    for _ in range(4):
-        d2 = np.sum((Tz - centre[:, None]) ** 2, axis=2)
-        u = np.clip(1.0 - d2 / CONSENSUS_REACH**2, 0.0, 1.0)
-        w = ramp * u * u
-        tot = w.sum(axis=1)
-        ok = tot > 1e-9
-        centre[ok] = np.einsum("kj,kjd->kd", w[ok], Tz[ok]) / tot[ok, None]
+    centre, w = biweight_centre(T, present, ramp, walk_tool)
     frames = _local_frames(walk_tool)
     rel = np.einsum("kab,kjb->kja", frames, Tz - centre[:, None])
     inlier = (w > 0.25 * w.max(axis=1, keepdims=True)) & (w > 0)
@@ -113,6 +100,29 @@ def local_consensus(
     lo = np.where(np.isfinite(lo), np.minimum(lo, 0.0), 0.0)
     hi = np.where(np.isfinite(hi), np.maximum(hi, 0.0), 0.0)
     return centre, np.stack([lo, hi], axis=2)
+
+
+def biweight_centre(T: np.ndarray, present: np.ndarray, weight: np.ndarray,
+                    fallback: np.ndarray, rounds: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Per row ``k``, the M-estimate of the points ``T[k, j]`` (``present[k, j]``; each
+    weighted ``weight[k, j]``) under Tukey's biweight (`CONSENSUS_REACH`), started at
+    their median (``fallback[k]`` for a row with none): ``(centre (n, 3), final weights
+    (n, m))``, 0 for a point beyond the reach."""
+    with warnings.catch_warnings():  # a row with no point has an all-NaN median
+        warnings.simplefilter("ignore", RuntimeWarning)
+        centre = np.nanmedian(np.where(present[..., None], T, np.nan), axis=1)
+    empty = ~present.any(axis=1)
+    centre[empty] = fallback[empty]
+    Tz = np.where(present[..., None], T, 0.0)
+    w = weight
+    for _ in range(rounds):
+        d2 = np.sum((Tz - centre[:, None]) ** 2, axis=2)
+        u = np.clip(1.0 - d2 / CONSENSUS_REACH**2, 0.0, 1.0)
+        w = weight * u * u
+        tot = w.sum(axis=1)
+        ok = tot > 1e-9
+        centre[ok] = np.einsum("kj,kjd->kd", w[ok], Tz[ok]) / tot[ok, None]
+    return centre, w
 
 
 def _walk_tools(ctx: PlannerContext, P: np.ndarray, history: Sequence[np.ndarray]) -> np.ndarray:

@@ -302,14 +302,20 @@ class Trajectory:
         return int(self.times.shape[0])
 
 
+def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """``[(start, stop), ...]``: the runs of consecutive True entries of ``mask`` (``stop``
+    exclusive)."""
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], np.asarray(mask, np.int8), [0]))))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
+
+
 def longest_run(mask: np.ndarray, t: np.ndarray) -> float:
     """Longest stretch of ``t`` (its last minus first entry) over consecutive True entries
     of ``mask``; 0 when none."""
-    if not mask.any():
+    runs = true_runs(mask)
+    if not runs:
         return 0.0
-    edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
-    return float(np.max(t[ends] - t[starts]))
+    return float(max(t[b - 1] - t[a] for a, b in runs))
 
 
 def beyond_limits(Q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:

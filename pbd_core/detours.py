@@ -19,14 +19,14 @@ plan is untouched, and so is a plan in a task frame.
 
 from __future__ import annotations
 
-import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pbd_core.consensus import CONSENSUS_REACH
+from pbd_core.consensus import biweight_centre
+from pbd_core.demonstration import true_runs
 from pbd_core.occupancy import OccupancyGrid
 from pbd_core.planner_context import PlannerContext
 from pbd_core.protocols import Robot
@@ -55,18 +55,19 @@ consensus is another strategy, not a detour)."""
 @dataclass(frozen=True)
 class AllConsensus:
     """Per walk pose: where the usable demonstrations agree (``centre`` (n, 3), NaN where
-    fewer than two do), how many agree (``support``), and the graph point of each demo
-    that counts (``points`` (n, demos), -1 where it does not)."""
+    fewer than two do) and the graph point of each demo that counts (``points``
+    (n, demos), -1 where it does not); per demo its usable points and their k-d tree
+    over the tool points (``trees``, None for a demo with none)."""
 
     centre: np.ndarray
-    support: np.ndarray
     points: np.ndarray
+    trees: list[tuple[np.ndarray, cKDTree] | None]
 
 
 def consensus_of_all(ctx: PlannerContext, usable: np.ndarray, X: np.ndarray) -> AllConsensus:
     """For each walk tool point ``X[k]``: the nearest usable tool point of every
-    demonstration within `DETOUR_REACH`, never behind that demo's progress, combined by
-    Tukey's biweight (`CONSENSUS_REACH`) started at their median. A demo's point counts
+    demonstration within `DETOUR_REACH`, never behind that demo's progress, combined as
+    `local_consensus` combines its candidates (`biweight_centre`). A demo's point counts
     when it is an inlier; the centre is NaN unless at least two demos and a majority of
     those near agree."""
     n, nd = len(X), ctx.n_demos
@@ -74,13 +75,17 @@ def consensus_of_all(ctx: PlannerContext, usable: np.ndarray, X: np.ndarray) -> 
     index = ctx.index
     hops = ctx.hops
     match = np.full((n, nd), -1, dtype=np.int64)
+    trees: list[tuple[np.ndarray, cKDTree] | None] = []
     for j in range(nd):
         ids = np.arange(ctx.first[j], ctx.last[j] + 1)
         ids = ids[usable[ids]]
         if ids.size == 0:
+            trees.append(None)
             continue
+        tree = cKDTree(tp[ids])
+        trees.append((ids, tree))
         kk = min(8, ids.size)
-        dist, nn = cKDTree(tp[ids]).query(X, k=kk, distance_upper_bound=DETOUR_REACH)
+        dist, nn = tree.query(X, k=kk, distance_upper_bound=DETOUR_REACH)
         found = np.asarray(dist).reshape(n, kk) < np.inf
         cand = ids[np.where(found, np.asarray(nn).reshape(n, kk), 0)]
         cand_idx = np.where(found, index[cand], -1).tolist()
@@ -94,45 +99,25 @@ def consensus_of_all(ctx: PlannerContext, usable: np.ndarray, X: np.ndarray) -> 
                     progress = max(progress, i)
                     break
     present = match >= 0
-    T = tp[np.maximum(match, 0)]
-    have = present.sum(axis=1)
-    with warnings.catch_warnings():  # a pose no demo is near has an all-NaN row
-        warnings.simplefilter("ignore", RuntimeWarning)
-        c = np.nanmedian(np.where(present[..., None], T, np.nan), axis=1)
-    c = np.where(np.isfinite(c), c, X)
-    w = present.astype(np.float64)
-    for _ in range(4):
-        d2 = np.sum((T - c[:, None]) ** 2, axis=2)
-        w = np.where(present, np.clip(1.0 - d2 / CONSENSUS_REACH**2, 0.0, 1.0) ** 2, 0.0)
-        tot = w.sum(axis=1)
-        ok = tot > 1e-9
-        c[ok] = np.einsum("kj,kjd->kd", w[ok], T[ok]) / tot[ok, None]
+    centre, w = biweight_centre(tp[np.maximum(match, 0)], present,
+                                present.astype(np.float64), X)
     inl = w > 0.0
-    support = inl.sum(axis=1)
+    have, support = present.sum(axis=1), inl.sum(axis=1)
     agreed = (have >= 2) & (support >= 2) & (2 * support > have)
-    centre = np.where(agreed[:, None], c, np.nan)
-    support = np.where(agreed, support, 0)
-    points = np.where(agreed[:, None] & inl, match, -1)
-    return AllConsensus(centre, support, points)
-
-
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """``[(start, stop), ...]`` of the runs of True in ``mask`` (stop exclusive)."""
-    d = np.diff(np.r_[0, mask.astype(np.int8), 0])
-    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(),
-                    strict=True))
+    return AllConsensus(np.where(agreed[:, None], centre, np.nan),
+                        np.where(agreed[:, None] & inl, match, -1), trees)
 
 
 @dataclass(frozen=True)
 class Detour:
-    """A stretch ``[start, stop]`` of the walk (both ends kept) and the poses that replace
-    the poses strictly between them, with their neighbours (graph points) and speeds."""
+    """A stretch ``[start, stop]`` of the walk (both ends kept) and the recorded graph
+    points whose poses replace the poses strictly between them, with each one's
+    neighbours (graph points)."""
 
     start: int
     stop: int
-    configurations: np.ndarray
+    points: np.ndarray
     neighbors: list[np.ndarray]
-    speeds: np.ndarray
 
 
 def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
@@ -152,7 +137,7 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
     # stretch of it does, there is nothing to look for (and the consensus is not built)
     demo = ctx.demo
     alone = np.array([h.size > 0 and demo[h].min() == demo[h].max() for h in history])
-    if not any(b - a >= DETOUR_MIN_POSES for a, b in _runs(alone)):
+    if not any(b - a >= DETOUR_MIN_POSES for a, b in true_runs(alone)):
         return []
     X = np.asarray(robot.tool_positions(Q), dtype=np.float64)
     agree = consensus_of_all(ctx, usable, X)
@@ -161,7 +146,7 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
     far = known & (off > DETOUR_MIN)
     near = known & (off <= DETOUR_JOIN)
     out: list[Detour] = []
-    for a, b in _runs(far):
+    for a, b in true_runs(far):
         if b - a < DETOUR_MIN_POSES or a == 0 or b >= n:  # it has to leave and come back
             continue
         lo, hi = a - 1, b
@@ -171,26 +156,29 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
             hi += 1
         if not (near[lo] and near[hi]) or hi - lo > DETOUR_MAX_SHARE * n:
             continue
-        if out and lo <= out[-1].stop:
+        floor = out[-1].stop if out else 1
+        if lo <= floor:
             continue
         lenders = np.zeros(ctx.n_demos)
         for h in history[a:b]:
             lenders[np.unique(ctx.demo[h])] += 1.0
         if np.count_nonzero(lenders >= 0.5 * (b - a)) >= 2:
             continue
-        detour = _along_agreeing_demo(ctx, robot, grid, usable, agree, Q, X, lo, hi, a, b)
+        detour = _along_agreeing_demo(ctx, robot, grid, agree, Q, X, a, b, floor,
+                                      int(DETOUR_MAX_SHARE * n))
         if detour is not None:
             out.append(detour)
     return out
 
 
 def _along_agreeing_demo(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
-                         usable: np.ndarray, agree: AllConsensus, Q: np.ndarray,
-                         X: np.ndarray, lo: int, hi: int, a: int, b: int) -> Detour | None:
-    """The stretch ``lo..hi`` of the walk (off the consensus on ``a..b-1``) replaced by the
-    recorded poses of the agreeing demonstration nearest the consensus over it, switched
-    onto where the walk passes within `SWITCH_REACH` of it before ``a`` and switched off
-    after ``b``, each switch a checked segment; None when no demonstration allows it."""
+                         agree: AllConsensus, Q: np.ndarray, X: np.ndarray, a: int, b: int,
+                         floor: int, longest: int) -> Detour | None:
+    """The walk off the consensus on ``a..b-1`` replaced by the recorded poses of the
+    agreeing demonstration nearest the consensus there, switched onto where the walk
+    passes within `SWITCH_REACH` of it before ``a`` (not before pose ``floor``) and off
+    after ``b``, at most ``longest`` poses apart, each pose and segment checked; None when
+    no demonstration allows it."""
     centres = agree.centre[a:b]
     counted = agree.points[a:b]
     order = []
@@ -201,55 +189,53 @@ def _along_agreeing_demo(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid 
         d = np.linalg.norm(ctx.tool_positions[counted[mine, j]] - centres[mine], axis=1)
         order.append((float(np.mean(d)), j))
     for _, j in sorted(order):
-        ids = np.arange(ctx.first[j], ctx.last[j] + 1)
-        ids = ids[usable[ids]]
-        if ids.size < 2:
+        kept = agree.trees[j]
+        if kept is None or kept[0].size < 2:
             continue
-        tree = cKDTree(ctx.tool_positions[ids])
+        ids, tree = kept
         dist, nn = tree.query(X)
-        cand_in = [k for k in range(a - 1, 0, -1) if dist[k] <= SWITCH_REACH]
-        cand_out = [k for k in range(b, len(X) - 1) if dist[k] <= SWITCH_REACH]
-        switch = _switches(ctx, robot, grid, Q, ids, nn, 0, cand_in, cand_out)
-        if switch is None:
-            continue
-        k_in, i_in, k_out, i_out = switch
-        pts = ids[i_in:i_out + 1]
-        if grid is not None:  # the recorded poses, and every step between them (a
-            # retrace the walk skips leaves two recorded poses next to each other)
-            full = np.concatenate([Q[k_in:k_in + 1], ctx.configurations[pts],
-                                   Q[k_out:k_out + 1]])
-            if not (grid.poses_safe(robot, full).all()
-                    and grid.segment_safe(robot, full[:-1], full[1:]).all()):
-                continue
-        neighbors = []
-        for p in pts.tolist():
-            k = int(np.clip(np.argmin(np.linalg.norm(X[k_in:k_out + 1] - ctx.tool_positions[p],
-                                                     axis=1)) + k_in, a, b - 1))
-            others = agree.points[k]
-            neighbors.append(np.unique(np.r_[p, others[others >= 0]]))
-        return Detour(k_in, k_out, ctx.configurations[pts].copy(), neighbors,
-                      ctx.speed[pts].astype(np.float64))
+        cand_in = [k for k in range(a - 1, floor - 1, -1) if dist[k] <= SWITCH_REACH]
+        cand_out = [k for k in range(b, min(len(X) - 1, a + longest))
+                    if dist[k] <= SWITCH_REACH]
+        for k_in, i_in, k_out, i_out in _switches(ctx, robot, grid, Q, ids, nn, cand_in,
+                                                  cand_out, longest):
+            pts = ids[i_in:i_out + 1]
+            if grid is not None:  # the recorded poses, and every step between them (a
+                # retrace the walk skips leaves two recorded poses next to each other)
+                full = np.concatenate([Q[k_in:k_in + 1], ctx.configurations[pts],
+                                       Q[k_out:k_out + 1]])
+                if not (grid.poses_safe(robot, full).all()
+                        and grid.segment_safe(robot, full[:-1], full[1:]).all()):
+                    continue
+            neighbors = []
+            for p in pts.tolist():
+                k = int(np.clip(np.argmin(np.linalg.norm(
+                    X[k_in:k_out + 1] - ctx.tool_positions[p], axis=1)) + k_in, a, b - 1))
+                others = agree.points[k]
+                neighbors.append(np.unique(np.r_[p, others[others >= 0]]))
+            return Detour(k_in, k_out, pts, neighbors)
     return None
 
 
 def _switches(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None, Q: np.ndarray,
-              ids: np.ndarray, nn: np.ndarray, lo: int, cand_in: list[int],
-              cand_out: list[int]) -> tuple[int, int, int, int] | None:
+              ids: np.ndarray, nn: np.ndarray, cand_in: list[int], cand_out: list[int],
+              longest: int) -> Iterator[tuple[int, int, int, int]]:
     """The walk poses where the switch onto and off a demonstration (its usable points
-    ``ids``, the nearest of each walk pose ``nn``) are made: the latest before the detour
-    and the earliest after it whose switching segments pass the grid checks, with the
-    demonstration's points there ``(k_in, i_in, k_out, i_out)``, ``i_in < i_out``."""
+    ``ids``, the nearest of each walk pose ``nn``) can be made, latest switch on and
+    earliest switch off first, at most ``longest`` poses apart, with the demonstration's
+    points there: ``(k_in, i_in, k_out, i_out)``, ``i_in < i_out``, both switching
+    segments passing the grid checks."""
 
     def safe(qa: np.ndarray, qb: np.ndarray) -> bool:
         return grid is None or bool(grid.segment_safe(robot, qa[None], qb[None])[0])
 
     for k_in in cand_in:
-        i_in = int(nn[k_in - lo])
+        i_in = int(nn[k_in])
         if not safe(Q[k_in], ctx.configurations[ids[i_in]]):
             continue
         for k_out in cand_out:
-            i_out = int(nn[k_out - lo])
-            if i_out > i_in and safe(ctx.configurations[ids[i_out]], Q[k_out]):
-                return k_in, i_in, k_out, i_out
-        return None
-    return None
+            i_out = int(nn[k_out])
+            if k_out - k_in <= longest and i_out > i_in and safe(
+                    ctx.configurations[ids[i_out]], Q[k_out]):
+                yield k_in, i_in, k_out, i_out
+                break

@@ -58,11 +58,6 @@ def _sq_threshold(distance: float, resolution: float) -> int:
     return math.floor((distance / resolution) ** 2 + _EPS)
 
 
-def _isqrt_reach(cap: int) -> int:
-    """Largest offset ``o`` with ``o * o <= cap``."""
-    return math.isqrt(max(int(cap), 0))
-
-
 def _voxel_float(X: np.ndarray, origin: np.ndarray, resolution: float) -> np.ndarray:
     """Nearest voxel ``rint((X - origin) / resolution)`` of points ``X`` (..., 3), as floats.
 

@@ -818,17 +818,16 @@ def _put_back_on_consensus(
     speeds: list[float],
 ) -> None:
     """Replace, in place, the stretches of a finished walk that follow one
-    demonstration's detour away from the others by safe poses along their consensus
-    (`pbd_core.detours`)."""
+    demonstration's detour away from the others by the recorded poses of a
+    demonstration that agrees with them (`pbd_core.detours`)."""
     Q = np.asarray(configs, dtype=np.float64)
     found = find_detours(ctx, robot, grid, usable, Q, history)
     for d in reversed(found):  # from the end, so that earlier indices stay valid
-        new_points = (list(d.configurations) if ctx.space == "joint"
-                      else list(np.asarray(robot.tool_positions(d.configurations))))
-        points[d.start + 1:d.stop] = [np.asarray(p, dtype=np.float64) for p in new_points]
-        configs[d.start + 1:d.stop] = [q.copy() for q in d.configurations]
-        history[d.start + 1:d.stop] = [h.copy() for h in d.neighbors]
-        speeds[d.start + 1:d.stop] = [float(v) for v in d.speeds]
+        replaced = slice(d.start + 1, d.stop)
+        points[replaced] = list(ctx.points[d.points])
+        configs[replaced] = list(ctx.configurations[d.points])
+        history[replaced] = d.neighbors
+        speeds[replaced] = ctx.speed[d.points].tolist()
 
 
 def _assemble(

@@ -101,11 +101,12 @@ def _write_scans(bag: ScannedBag, out: Path, problems: list[str]) -> dict[str, i
 
 
 def _rewrite(p: Path, bag: ScannedBag, problems: list[str],
-             before_replace: Callable[[], None]) -> dict[str, int]:
+             before_replace: Callable[[ScannedBag], None]) -> dict[str, int]:
     """Rewrite the bag directory ``p`` from its scan: the new bag is assembled in a
-    temporary directory next to it, ``before_replace()`` runs, then the new MCAP file and
-    metadata.yaml are moved in. A failure (disk full, ...) leaves the bag as it was and
-    raises `BagError`."""
+    temporary directory next to it and scanned, ``before_replace(new_scan)`` runs (it may
+    raise `BagError` to keep the bag as it is), then the new MCAP file and metadata.yaml
+    are moved in. A failure (disk full, ...) leaves the bag as it was and raises
+    `BagError`."""
     import tempfile
 
     tmp_root = Path(tempfile.mkdtemp(prefix=f".{p.name}.rewrite.", dir=p.parent))
@@ -116,7 +117,7 @@ def _rewrite(p: Path, bag: ScannedBag, problems: list[str],
         if check.counts() != counts:
             raise BagError(p, f"the rewritten bag reads back as {check.counts()}, "
                            f"not {counts}; the bag is unchanged")
-        before_replace()
+        before_replace(check)
         os.replace(out / f"{p.name}.mcap", p / f"{p.name}.mcap")
         os.replace(out / METADATA, p / METADATA)
     except BagError:
@@ -158,10 +159,13 @@ def rechunk_bag(path: str | Path) -> dict[str, int]:
     if len(bag.scans) != 1 or bag.scans[0][0] == p:
         raise BagError(p, "rechunking takes a bag of one MCAP file")
     before = _messages(bag)
-    counts = _rewrite(p, bag, problems, lambda: None)
-    if _messages(scan_bag(p)) != before:
-        raise BagError(p, "the rechunked bag holds other messages than the original")
-    return counts
+
+    def same_messages(new: ScannedBag) -> None:
+        if _messages(new) != before:
+            raise BagError(p, "the rechunked bag would hold other messages than the "
+                           "original; the bag is unchanged")
+
+    return _rewrite(p, bag, problems, same_messages)
 
 
 def recover_bag(path: str | Path) -> RecoveryReport:
@@ -189,7 +193,7 @@ def recover_bag(path: str | Path) -> RecoveryReport:
         raise BagError(p, "; ".join(problems) + "; no message could be recovered")
     kept: list[Path] = []
 
-    def keep_originals() -> None:
+    def keep_originals(_new: ScannedBag) -> None:
         kept.extend(_aside(f) for f, _ in bag.scans)
         meta_file = p / METADATA
         if os.path.lexists(meta_file) and any(n.startswith(METADATA) for n in bag.notes):

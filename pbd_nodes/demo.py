@@ -212,7 +212,7 @@ def run(out: Path | str | None = None, *, interactive: bool = False, seed: int =
     from pbd_core.scenarios import SCENARIOS
     from pbd_msgs_py import convert
     from pbd_msgs_py.write import write_plan
-    from pbd_nodes import service
+    from pbd_nodes import names, service
     from pbd_nodes.clients import SpinningNode
     from pbd_nodes.launcher import Launcher, check_domain_id, user_domain_id, view_files
     from pbd_nodes.qos import COMMAND_QOS
@@ -270,11 +270,11 @@ def run(out: Path | str | None = None, *, interactive: bool = False, seed: int =
                 ):
                     if not client.triggers.wait_for(name, 60.0):
                         raise PbdError(f"{name} did not come up; see {out / 'logs'}")
-                questions = client.inbox(String, "/pbd/question")
+                questions = client.inbox(String, f"/{names.QUESTION}")
                 scripted = client.inbox(String, "/sim_wam/scripted_answer")
-                client.inbox(String, "/wam/status", COMMAND_QOS,
+                client.inbox(String, f"/{names.STATUS}", COMMAND_QOS,
                              on_message=lambda m: _report_synthesis(m, progress))
-                trajectories = client.inbox(JointTrajectory, "/plan/joint_trajectory")
+                trajectories = client.inbox(JointTrajectory, convert.PLAN_TRAJECTORY_TOPIC)
                 progress(
                     f"teaching the {scenario!r} scenario with the scripted teacher on the "
                     f"{robot} (seed {seed}; demonstrations played at x{SPEED:g} speed)"

@@ -52,7 +52,7 @@ from pbd_nodes.params import (
 )
 from pbd_nodes.qos import LATCHED_QOS
 from pbd_nodes.ros_convert import plan_messages
-from pbd_nodes.service import alignment_text, plan_metrics, plan_refusal
+from pbd_nodes.service import alignment_text, plan_refusal, plan_summary
 
 
 class PlannerNode(PbdNode):
@@ -123,7 +123,7 @@ class PlannerNode(PbdNode):
             return trigger_reply(response, False, f"cannot plan from {where}{frame}: {exc}")
         # the CLI's rule: a plan short of the goal, or leaving the demonstrated free space,
         # is neither published as a trajectory nor executed
-        refusal = plan_refusal(plan_metrics(model, result, task_frame)["plan"], result)
+        refusal = plan_refusal(plan_summary(model, result, task_frame), result)
         if refusal:
             return trigger_reply(response, False, f"cannot plan from {where}: {refusal}; "
                                  "nothing published or executed")

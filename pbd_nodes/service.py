@@ -195,11 +195,12 @@ def _carried(old: AnswerBook | None, new: AnswerBook) -> dict[str, list[str]]:
     return {"answers_kept": kept, "answers_dropped": dropped}
 
 
-def plan_metrics(
+def plan_summary(
     model: TaskModel, result: Plan, task_frame: np.ndarray | None = None
 ) -> dict[str, Any]:
-    """SPEC 7 metrics of a plan, of the demos it followed, and of all demos (in the task
-    frame for a task-frame model)."""
+    """SPEC 7 metrics of a plan against the demos it followed, its safety in the
+    occupancy grid and whether it reached the goal (in the task frame for a task-frame
+    model): what `plan_refusal` judges."""
     robot = model.planning_robot(task_frame, result.configurations[0])
     tool = result.tool_positions
     followed = (
@@ -207,30 +208,36 @@ def plan_metrics(
         if hasattr(result, "followed_demos")
         else []
     ) or list(range(len(model.trajectories)))
-    demo_paths = [np.asarray(t.tool_positions) for t in model.trajectories]
     poses_ok, segments_ok = model.grid.path_safe(robot, result.configurations)
-    out = {
-        "plan": {
-            **metrics.path_metrics(tool),
-            "unsafe_poses": int(np.count_nonzero(~poses_ok)),
-            "unsafe_segments": int(np.count_nonzero(~segments_ok)),
-            "fidelity": float(metrics.fidelity(tool, [demo_paths[i] for i in followed])),
-            "points": len(tool),
-            "duration": float(result.time_from_start[-1]) if len(tool) else 0.0,
-            "reached_goal": bool(result.reached_goal),
-            "stop_reason": result.stop_reason,
-            "followed_demos": [model.demo_names[i] for i in followed],
-            "aligned_start": int(result.aligned_start),
-        },
-        "demos": {
-            name: metrics.path_metrics(p)
-            for name, p in zip(model.demo_names, demo_paths, strict=True)
+    return {
+        **metrics.path_metrics(tool),
+        "unsafe_poses": int(np.count_nonzero(~poses_ok)),
+        "unsafe_segments": int(np.count_nonzero(~segments_ok)),
+        "fidelity": float(metrics.fidelity(
+            tool, [np.asarray(model.trajectories[i].tool_positions) for i in followed])),
+        "points": len(tool),
+        "duration": float(result.time_from_start[-1]) if len(tool) else 0.0,
+        "reached_goal": bool(result.reached_goal),
+        "stop_reason": result.stop_reason,
+        "followed_demos": [model.demo_names[i] for i in followed],
+        "aligned_start": int(result.aligned_start),
+    }
+
+
+def plan_metrics(
+    model: TaskModel, result: Plan, task_frame: np.ndarray | None = None
+) -> dict[str, Any]:
+    """`plan_summary`, with the metrics of every demo and their mean beside it."""
+    demos = {name: metrics.path_metrics(np.asarray(t.tool_positions))
+             for name, t in zip(model.demo_names, model.trajectories, strict=True)}
+    return {
+        "plan": plan_summary(model, result, task_frame),
+        "demos": demos,
+        "demo_mean": {
+            "length": float(np.mean([d["length"] for d in demos.values()])),
+            "curvature_mean": float(np.mean([d["curvature"]["mean"] for d in demos.values()])),
         },
     }
-    lengths = [d["length"] for d in out["demos"].values()]
-    curv = [d["curvature"]["mean"] for d in out["demos"].values()]
-    out["demo_mean"] = {"length": float(np.mean(lengths)), "curvature_mean": float(np.mean(curv))}
-    return out
 
 
 GOAL_TOLERANCE = 0.01

@@ -90,6 +90,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
+from pbd_core.demonstration import true_runs
 from pbd_core.errors import ScenarioError
 from pbd_core.scenarios import geometry as geo
 from pbd_core.scenarios.library import (
@@ -357,9 +358,7 @@ def _deviate(g: Gesture, room: Room, rng: np.random.Generator, speed: float,
         if e["kind"] == "turn_overshoot":
             k = int(np.searchsorted(s, e["s0"]))
             e["overshoot_m"] = round(float(np.linalg.norm(delta[k])), 5)
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], split.astype(np.int8), [0]])))
-    zones = [(float(s[a]), float(s[b - 1])) for a, b in zip(edges[::2], edges[1::2],
-                                                            strict=True)]
+    zones = [(float(s[a]), float(s[b - 1])) for a, b in true_runs(split)]
     return P + delta, dirs, records, detours, zones
 
 

@@ -54,6 +54,12 @@ STALL_STEPS = 8
 MAX_CORRECTION_STEPS = 2.0
 """Longest SDF correction (sec. 6.3) accepted, in lengths of the step it corrects, where
 there are no recorded poses of the neighbours to measure it against (`_stays_near`)."""
+CHECK_BATCH = 32
+"""Most walk steps taken before their segments go to the occupancy grid in one call
+(`OccupancyGrid.segment_safe`, the poses of `OccupancyGrid.check_line`). From the first
+unsafe one the walk is taken again with that step checked and corrected (sec. 6.3), so
+the plan is the one of checking every step as it is taken; the batch starts at two
+steps and doubles after every batch that passes. 1 checks each step as it is taken."""
 IK_TOL = 2e-6
 """Tool-point tolerance (m) of the IK that tracks a workspace plan: well below the
 tens of micrometres at which a 5 mm-sampled path shows curvature."""
@@ -225,6 +231,13 @@ class _Walker:
         self.current = np.full(ctx.n_demos, -1, dtype=np.int64)
         self.min_n = min(MIN_NEIGHBORS, ctx.n_demos)
         self.phase = 0.0
+
+    def state(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """What `set_neighbors` changes, for `restore`."""
+        return self.progress.copy(), self.current.copy(), self.phase
+
+    def restore(self, state: tuple[np.ndarray, np.ndarray, float]) -> None:
+        self.progress[:], self.current[:], self.phase = state[0], state[1], state[2]
 
     def set_neighbors(self, nbrs: np.ndarray) -> None:
         ctx = self.ctx
@@ -508,110 +521,146 @@ def _plan(
             ctx, robot, points, configs, history, speeds, False, StopReason.PARTIAL, corrections
         )
 
-    for step in range(1, max_steps + 1):
-        s = succ_all[nbrs]
-        has = s >= 0
-        blocked = (s >= 0) & ~walker.heads_allowed[np.where(s >= 0, s, 0)]
-        if not walker.heads_allowed[nbrs].all() or blocked.all():
-            keep = walker.heads_allowed[nbrs] & ~blocked
-            nbrs = walker.extend(p, nbrs[keep]) if keep.any() else walker.replace(p)
-            if nbrs.size == 0:
-                reason = StopReason.NO_NEIGHBORS
-                break
+    # Steps whose segment is not checked yet (`CHECK_BATCH`): the state at the start of
+    # each, its segment's ends.
+    batched = grid is not None and stop is None and CHECK_BATCH > 1
+    pending: list[tuple[tuple[Any, ...], np.ndarray, np.ndarray]] = []
+    batch, first_step, checked_step = min(2, CHECK_BATCH), 1, 0
+
+    def first_unsafe() -> int | None:
+        """Index in ``pending`` of the first step whose segment the grid rejects."""
+        ok = grid.segment_safe(robot, np.array([e[1] for e in pending]),
+                               np.array([e[2] for e in pending]))
+        return None if ok.all() else int(np.argmin(ok))
+
+    while True:
+        retake = False
+        for step in range(first_step, max_steps + 1):
+            state = (step, p, q, nbrs, stalled, corrections, len(points), walker.state())
             s = succ_all[nbrs]
             has = s >= 0
-        d_now = np.linalg.norm(pts_all[nbrs] - p, axis=1)
-        w_now = 1.0 / (d_u + d_now)
-        if not has.all() and (w_now[~has].sum() >= 0.5 * w_now.sum() or not has.any()):
-            reached, reason = True, StopReason.GOAL
-            break
-        if walker.phase > 0.8:
-            ends = ctx.last[ctx.demo[nbrs]]
-            goal = (w_now / w_now.sum()) @ pts_all[ends]
-            if float(np.linalg.norm(goal - p)) <= d_u:
+            blocked = (s >= 0) & ~walker.heads_allowed[np.where(s >= 0, s, 0)]
+            if not walker.heads_allowed[nbrs].all() or blocked.all():
+                keep = walker.heads_allowed[nbrs] & ~blocked
+                nbrs = walker.extend(p, nbrs[keep]) if keep.any() else walker.replace(p)
+                if nbrs.size == 0:
+                    reason = StopReason.NO_NEIGHBORS
+                    break
+                s = succ_all[nbrs]
+                has = s >= 0
+            d_now = np.linalg.norm(pts_all[nbrs] - p, axis=1)
+            w_now = 1.0 / (d_u + d_now)
+            if not has.all() and (w_now[~has].sum() >= 0.5 * w_now.sum() or not has.any()):
                 reached, reason = True, StopReason.GOAL
                 break
-        if stalled >= STALL_STEPS:
-            # no progress: march the neighbours forward along their demos (sec. 6.2)
-            ahead = s[has & walker.heads_allowed[np.where(s >= 0, s, 0)]]
-            if ahead.size == 0 or stalled >= 4 * STALL_STEPS:
+            if walker.phase > 0.8:
+                ends = ctx.last[ctx.demo[nbrs]]
+                goal = (w_now / w_now.sum()) @ pts_all[ends]
+                if float(np.linalg.norm(goal - p)) <= d_u:
+                    reached, reason = True, StopReason.GOAL
+                    break
+            if stalled >= STALL_STEPS:
+                # no progress: march the neighbours forward along their demos (sec. 6.2)
+                ahead = s[has & walker.heads_allowed[np.where(s >= 0, s, 0)]]
+                if ahead.size == 0 or stalled >= 4 * STALL_STEPS:
+                    reason = StopReason.STALLED
+                    break
+                nbrs = ahead
+                walker.set_neighbors(nbrs)
+                s = succ_all[nbrs]
+                has = s >= 0
+                if not has.any():
+                    reached, reason = True, StopReason.GOAL
+                    break
+            try:
+                p_plus, _ = weighted_point_extension(p, pts_all[nbrs[has]], pts_all[s[has]], d_u)
+            except PlanningError:
                 reason = StopReason.STALLED
                 break
-            nbrs = ahead
-            walker.set_neighbors(nbrs)
-            s = succ_all[nbrs]
-            has = s >= 0
-            if not has.any():
-                reached, reason = True, StopReason.GOAL
-                break
-        try:
-            p_plus, _ = weighted_point_extension(p, pts_all[nbrs[has]], pts_all[s[has]], d_u)
-        except PlanningError:
-            reason = StopReason.STALLED
-            break
-        if joint:
-            p_plus = np.clip(p_plus, lower, upper)
-        new = walker.extend(p_plus, nbrs)
-        if new.size == 0:  # the demos' retraces are all there is
-            walker.usable, kept = walker.usable_retraces, walker.usable
+            if joint:
+                p_plus = np.clip(p_plus, lower, upper)
             new = walker.extend(p_plus, nbrs)
-            walker.usable = kept
-        if new.size == 0:
-            reason = StopReason.NO_NEIGHBORS
-            break
-        p_new = refine(p_plus, pts_all[new], d_u)
-        dn = np.sqrt(np.einsum("ij,ij->i", pts_all[new] - p_new, pts_all[new] - p_new))
-        wn = 1.0 / (d_u + dn)
-        wn /= wn.sum()
-        if joint:
-            p_new = np.clip(p_new, lower, upper)
-            q_new = p_new
-        else:
-            q_new = _track(
-                robot,
-                p_new,
-                q,
-                wn @ ctx.configurations[new],
-                _project_rotation(np.einsum("n,nij->ij", wn, rotations[new])),
-                ik_seed,
-            )
-            if q_new is None:
-                reason = StopReason.IK_FAILED
+            if new.size == 0:  # the demos' retraces are all there is
+                walker.usable, kept = walker.usable_retraces, walker.usable
+                new = walker.extend(p_plus, nbrs)
+                walker.usable = kept
+            if new.size == 0:
+                reason = StopReason.NO_NEIGHBORS
                 break
-        if grid is not None:
-            q_safe, n_corr, _ = _make_safe(
-                robot,
-                grid,
-                sdf,
-                q,
-                q_new,
-                lower,
-                upper,
-                from_safe=prev_safe,
-                # the new neighbours' recorded poses, then the old ones' next poses
-                fallback=recorded_fallback(np.concatenate([new, s[has]])),
-            )
-            if q_safe is None:
-                reason = StopReason.UNSAFE
+            p_new = refine(p_plus, pts_all[new], d_u)
+            dn = np.sqrt(np.einsum("ij,ij->i", pts_all[new] - p_new, pts_all[new] - p_new))
+            wn = 1.0 / (d_u + dn)
+            wn /= wn.sum()
+            if joint:
+                p_new = np.clip(p_new, lower, upper)
+                q_new = p_new
+            else:
+                q_new = _track(
+                    robot,
+                    p_new,
+                    q,
+                    wn @ ctx.configurations[new],
+                    _project_rotation(np.einsum("n,nij->ij", wn, rotations[new])),
+                    ik_seed,
+                )
+                if q_new is None:
+                    reason = StopReason.IK_FAILED
+                    break
+            if batched and prev_safe and step > checked_step:
+                pending.append((state, q, np.asarray(q_new, dtype=np.float64)))
+            elif grid is not None:
+                q_safe, n_corr, _ = _make_safe(
+                    robot,
+                    grid,
+                    sdf,
+                    q,
+                    q_new,
+                    lower,
+                    upper,
+                    from_safe=prev_safe,
+                    # the new neighbours' recorded poses, then the old ones' next poses
+                    fallback=recorded_fallback(np.concatenate([new, s[has]])),
+                )
+                if q_safe is None:
+                    reason = StopReason.UNSAFE
+                    break
+                prev_safe = True  # every pose `_make_safe` returns is safe
+                corrections += n_corr
+                if q_safe is not q_new:
+                    q_new = q_safe
+                    p_new = q_new.copy() if joint else np.asarray(robot.tool_position(q_new))
+            moved = float(np.linalg.norm(np.asarray(p_new) - p))
+            # no progress: barely moving, or going to and fro over the last steps
+            net = float(np.linalg.norm(np.asarray(p_new) - points[max(0, len(points) - 4)]))
+            stalled = stalled + 1 if moved < 0.1 * d_u or net < 0.5 * d_u else 0
+            p, q, nbrs = p_new, np.asarray(q_new, dtype=np.float64), new
+            walker.set_neighbors(nbrs)
+            points.append(p.copy())
+            configs.append(q.copy())
+            history.append(nbrs.copy())
+            speeds.append(float(wn @ ctx.speed[nbrs]))
+            if stop is not None and stop(step, partial()):
+                reason = StopReason.STOPPED
                 break
-            prev_safe = True  # every pose `_make_safe` returns is safe
-            corrections += n_corr
-            if q_safe is not q_new:
-                q_new = q_safe
-                p_new = q_new.copy() if joint else np.asarray(robot.tool_position(q_new))
-        moved = float(np.linalg.norm(np.asarray(p_new) - p))
-        # no progress: barely moving, or going to and fro over the last steps
-        net = float(np.linalg.norm(np.asarray(p_new) - points[max(0, len(points) - 4)]))
-        stalled = stalled + 1 if moved < 0.1 * d_u or net < 0.5 * d_u else 0
-        p, q, nbrs = p_new, np.asarray(q_new, dtype=np.float64), new
-        walker.set_neighbors(nbrs)
-        points.append(p.copy())
-        configs.append(q.copy())
-        history.append(nbrs.copy())
-        speeds.append(float(wn @ ctx.speed[nbrs]))
-        if stop is not None and stop(step, partial()):
-            reason = StopReason.STOPPED
+            if len(pending) >= batch:
+                bad = first_unsafe()
+                retake = bad is not None
+                if retake:
+                    break
+                pending.clear()
+                batch = min(2 * batch, CHECK_BATCH)
+        if pending and not retake:  # the walk ended with steps not checked yet
+            bad = first_unsafe()
+            retake = bad is not None
+        if not retake:
             break
+        # take the walk again from the first step whose segment is unsafe, checking it
+        (first_step, p, q, nbrs, stalled, corrections, kept, walker_state) = pending[bad][0]
+        walker.restore(walker_state)
+        del points[kept:], configs[kept:], history[kept:], speeds[kept:]
+        reached, reason = False, StopReason.MAX_STEPS
+        pending.clear()
+        checked_step, batch = first_step, min(2, CHECK_BATCH)
 
     if reached:
         corrections += _approach_goal(

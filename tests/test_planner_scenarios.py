@@ -361,3 +361,23 @@ def test_novice_plans_recover_the_task_not_the_wobble() -> None:
         assert lengths[-1] <= 1.06 * metrics.path_length(noms[i]), demo
     assert np.mean(lengths) <= 0.9 * demo_len
     assert (demo_k - np.mean(ks)) / (demo_k - free_k) >= 0.5
+
+
+def test_checking_the_walk_in_batches_gives_the_walk_checked_step_by_step(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The walk sends its steps to the occupancy grid in batches (`CHECK_BATCH`) and,
+    from the first unsafe one, walks again with that step corrected: on the novice artist
+    set, where the plan from demo_000 needs corrections, the plan is the very one of
+    checking every step as it is taken, and every pose and segment of it is safe."""
+    from pbd_core import planner
+
+    s = novice("artist")
+    batched = s.plan_from("demo_000", smooth=False)
+    monkeypatch.setattr(planner, "CHECK_BATCH", 1)
+    stepwise = s.plan_from("demo_000", smooth=False)
+    assert stepwise.corrections > 0, "no step needed a correction: nothing was retaken"
+    assert batched.corrections == stepwise.corrections
+    assert batched.stop_reason == stepwise.stop_reason and batched.reached_goal
+    np.testing.assert_array_equal(batched.configurations, stepwise.configurations)
+    poses, segments = s.model.grid.path_safe(s.model.robot, batched.configurations)
+    assert poses.all() and segments.all()

@@ -7,7 +7,8 @@ is learned (joint space, default ``d_u``) and planned from its first demo as wel
 ``learn_s`` sums the graph, planner context (with its retrace marks) and grid + SDF
 builds; ``smooth_s_per_plan`` is the `smooth` that `TaskModel.plan` applies to a plan that
 reaches the goal (both smoothings, `follow_consensus` and `smooth_walk`, the smoother
-kept), so one plan costs ``s_per_plan + smooth_s_per_plan``.
+kept, then `smooth_across_scales`), so one plan costs ``s_per_plan +
+smooth_s_per_plan``.
 
 ``--robot NAME`` (repeatable: wam, panda, ur5) measures those robots instead: for a
 robot other than the WAM the synthetic demonstrations run in its joint space through
@@ -108,7 +109,7 @@ def time_plans(ctx: PlannerContext, robot: RobotModel, starts: list[np.ndarray],
         per_plan.append(dt)
         if grid is not None and p.reached_goal:
             t0 = time.perf_counter()
-            smooth(p, robot, grid)
+            smooth(p, robot, grid, [t.tool_positions for t in ctx.trajectories])
             per_smooth.append(time.perf_counter() - t0)
     out = {
         "plans": len(starts),

@@ -286,7 +286,7 @@ def _banded_matvec(H: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
-def _jacobian_steps(robot: Robot, Q: np.ndarray) -> np.ndarray:
+def tool_move_steps(robot: Robot, Q: np.ndarray) -> np.ndarray:
     """Per configuration, the (J, 3) map from a tool-point move to the joint move that
     makes it with the tool orientation held (damped least squares through the tool
     Jacobian)."""
@@ -296,10 +296,10 @@ def _jacobian_steps(robot: Robot, Q: np.ndarray) -> np.ndarray:
     return Jt @ np.linalg.solve(A, np.eye(6)[None, :, :3].repeat(len(Q), axis=0))
 
 
-def _lift(robot: Robot, Q_ref: np.ndarray, steps: np.ndarray, target: np.ndarray,
+def lift_to_tool_path(robot: Robot, Q_ref: np.ndarray, steps: np.ndarray, target: np.ndarray,
           lower: np.ndarray, upper: np.ndarray, iters: int = 2) -> np.ndarray:
     """Configurations near ``Q_ref`` putting the tool point on ``target`` with the tool
-    orientation of ``Q_ref`` held (`_jacobian_steps` of ``Q_ref``, Newton steps with the
+    orientation of ``Q_ref`` held (`tool_move_steps` of ``Q_ref``, Newton steps with the
     Jacobian kept: the moves are millimetres)."""
     Q = Q_ref.copy()
     for _ in range(iters):
@@ -601,7 +601,7 @@ def follow_consensus(
     where the walk itself lies, ``tolerance`` along the path), narrowed sideways to the
     corridor of the occupancy grid nearest the consensus (`_lane`). The configurations
     follow it from the smoothed walk (`POSTURE_STIFFNESS`), the tool orientation held
-    (`_lift`). Where a pose fails the occupancy-grid check (sec. 6.3: the pose, and the
+    (`lift_to_tool_path`). Where a pose fails the occupancy-grid check (sec. 6.3: the pose, and the
     segment to the next pose), the boxes around it shrink toward the walk (which passed
     those checks) and the path is solved again; after ``rounds`` the walk is kept. A pose
     or segment unsafe in the walk already (an arm started just outside the swept space)
@@ -646,7 +646,7 @@ def follow_consensus(
     lo[corner, 0] = hi[corner, 0] = walk_rel[corner, 0]
     Q_ref = np.clip(smoothing_spline(Q0, np.r_[1e12, np.ones(n - 2), 1e12], POSTURE_STIFFNESS),
                     lower, upper)
-    steps = _jacobian_steps(robot, Q_ref)
+    steps = tool_move_steps(robot, Q_ref)
     # the safe anchor of each pose: the walk's place along the path and height, the
     # lane's chosen offset sideways (the walk's own where there is no grid)
     anchor = walk_rel.copy()
@@ -678,7 +678,7 @@ def follow_consensus(
         hi_k = np.where(walk[:, None], 0.0, hi - centre)
         X = smooth_in_box(C + np.einsum("kab,ka->kb", frames, centre), frames, lo_k, hi_k,
                           stiffness)
-        cand = _lift(robot, Q_ref, steps, X, lower, upper)
+        cand = lift_to_tool_path(robot, Q_ref, steps, X, lower, upper)
         cand[walk] = Q0[walk]
         if grid is None:
             Q = cand

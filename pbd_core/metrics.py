@@ -166,29 +166,66 @@ SPREAD_REACH = 0.02
 def spread_excess(plan_P: Any, demo_Ps: Sequence[Any], floor: float = SPREAD_FLOOR,
                   reach: float = SPREAD_REACH) -> float:
     """How far (m) a plan leaves the local spread of the demos it followed (SPEC 7
-    fidelity, relative to how widely they spread): per plan point, its distance to the
-    nearest demo less half the spread of the demos' nearest points to it (the largest
-    distance between two of those within ``reach`` of it), at least ``floor``; the
-    largest over the plan. At most 0 when every plan point lies within the demos' local
-    spread."""
-    plan = _as_path(plan_P, what="plan path")
-    demos = [_as_path(d, what="demonstration") for d in demo_Ps]
-    if not demos:
-        raise MetricsError("spread_excess needs at least one demonstration")
-    near = []
-    dist = []
-    for D in demos:
-        d, i = cKDTree(D).query(plan, k=1)
-        near.append(D[i])
-        dist.append(d)
-    Y = np.stack(near, axis=1)  # (N, demos, dims)
-    dist_ = np.stack(dist, axis=1)
-    local = dist_ <= reach
-    pair = np.linalg.norm(Y[:, :, None] - Y[:, None], axis=3)
-    pair = np.where(local[:, :, None] & local[:, None, :], pair, 0.0)
-    diam = np.max(pair, axis=(1, 2))
-    excess = np.min(dist_, axis=1) - np.maximum(0.5 * diam, floor)
-    return float(np.max(excess))
+    fidelity, relative to how widely they spread): the largest of `spread_excesses`. At
+    most 0 when every plan point lies within the demos' local spread."""
+    return float(np.max(spread_excesses(plan_P, demo_Ps, floor, reach)))
+
+
+def spread_excesses(plan_P: Any, demo_Ps: Sequence[Any], floor: float = SPREAD_FLOOR,
+                    reach: float = SPREAD_REACH) -> np.ndarray:
+    """Per plan point (N,), how far (m) it lies outside the local spread of the demos
+    (`LocalSpread.excesses`)."""
+    return LocalSpread(demo_Ps, floor, reach).excesses(plan_P)
+
+
+class LocalSpread:
+    """The local spread of a set of demonstration paths (`spread_excess`), their k-d
+    trees built once for many queries."""
+
+    def __init__(self, demo_Ps: Sequence[Any], floor: float = SPREAD_FLOOR,
+                 reach: float = SPREAD_REACH) -> None:
+        self.demos = [_as_path(d, what="demonstration") for d in demo_Ps]
+        if not self.demos:
+            raise MetricsError("spread_excess needs at least one demonstration")
+        self.trees = [cKDTree(D) for D in self.demos]
+        self.all = cKDTree(np.concatenate(self.demos))
+        self.floor, self.reach = float(floor), float(reach)
+
+    def _nearest(self, plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per plan point, each demo's nearest point (N, demos, dims) and its distance."""
+        near, dist = [], []
+        for D, tree in zip(self.demos, self.trees, strict=True):
+            d, i = tree.query(plan, k=1)
+            near.append(D[i])
+            dist.append(d)
+        return np.stack(near, axis=1), np.stack(dist, axis=1)
+
+    def _excess(self, Y: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        local = dist <= self.reach
+        pair = np.linalg.norm(Y[:, :, None] - Y[:, None], axis=3)
+        pair = np.where(local[:, :, None] & local[:, None, :], pair, 0.0)
+        diam = np.max(pair, axis=(1, 2))
+        return np.min(dist, axis=1) - np.maximum(0.5 * diam, self.floor)
+
+    def excesses(self, plan_P: Any) -> np.ndarray:
+        """Per plan point (N,), how far (m) it lies outside the local spread of the demos:
+        its distance to the nearest demo less half the spread of the demos' nearest
+        points to it (the largest distance between two of those within ``reach`` of it),
+        at least ``floor``."""
+        plan = _as_path(plan_P, what="plan path")
+        return self._excess(*self._nearest(plan))
+
+    def within(self, plan_P: Any, allowed: np.ndarray) -> np.ndarray:
+        """Per plan point, whether its `excesses` value is at most ``allowed`` (N,); the
+        spread is only measured where the nearest demo lies farther than ``floor +
+        allowed``."""
+        plan = _as_path(plan_P, what="plan path")
+        limit = np.broadcast_to(np.asarray(allowed, dtype=np.float64), (len(plan),))
+        ok = self.all.query(plan, k=1)[0] <= self.floor + limit
+        far = np.flatnonzero(~ok)
+        if far.size:
+            ok[far] = self._excess(*self._nearest(plan[far])) <= limit[far]
+        return ok
 
 
 def _json_float(x: float) -> float | None:

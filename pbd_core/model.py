@@ -633,7 +633,8 @@ class TaskModel(ModelStorage, TaskFrameChecks, QuestionPlans):
             seed=seed,
         )
         if smooth_result and result.reached_goal:
-            result = smooth(result, robot, self.grid)
+            result = smooth(result, robot, self.grid,
+                            [t.tool_positions for t in self.trajectories])
         if align is not None:
             result = with_start_alignment(result, robot, align, self.joint_speed())
         if robot.task_frame is not None:

@@ -4,10 +4,20 @@ the demonstrated occupancy grid or a segment across it."""
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import numpy as np
+from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
-from pbd_core.consensus import follow_consensus, smoothing_spline
+from pbd_core.consensus import (
+    follow_consensus,
+    lift_to_tool_path,
+    smoothing_spline,
+    tool_move_steps,
+)
+from pbd_core.metrics import LocalSpread
 from pbd_core.occupancy import OccupancyGrid
 from pbd_core.plan import Plan
 from pbd_core.protocols import Robot
@@ -29,7 +39,22 @@ pass is bounded by the same caps around the unsmoothed plan."""
 WALK_CORNER_CURVATURE = 60.0
 """Curvature (1/m) of the demonstrated tool paths above which `smooth_walk` treats a
 turn as part of the task (e.g. a maze corner) and moves the plan there by at most
-`SMOOTH_TOLERANCE`."""
+`SMOOTH_TOLERANCE`, and `smooth_across_scales` leaves it where it is."""
+SCALES = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)
+"""Widths (plan steps, the sigma of a Gaussian along the tool path) at which
+`smooth_across_scales` smooths, each tried where the narrower ones pass."""
+SCALE_SLOPE = 8.0
+"""Plan steps over which `smooth_across_scales` changes its width by one of `SCALES`:
+a width that changes faster bends the path where it changes."""
+SCALE_ROUNDS = 8
+"""Rounds of `smooth_across_scales` that narrow the width around failing poses before
+a pass keeps its input."""
+SCALE_PASSES = 2
+"""Passes of `smooth_across_scales`, each from the result of the one before."""
+SCALE_TURN = 90.0
+"""Largest turn (deg) of the tool path across a width of `smooth_across_scales` (between
+the chords to the poses two widths before and after): a wider Gaussian would pull the
+path in at a reversal or a sharp corner of the task (a touch, out and back)."""
 
 
 def _spread(plan: Plan, n: int) -> np.ndarray:
@@ -46,6 +71,15 @@ def _spread(plan: Plan, n: int) -> np.ndarray:
             D -= np.outer(D @ tangent[i], tangent[i])
             out[i] = float(np.max(np.linalg.norm(D, axis=1)))
     return out
+
+
+def _task_corners(plan: Plan, n: int) -> np.ndarray:
+    """Per pose (n,), whether the plan's neighbours turn there sharply
+    (`WALK_CORNER_CURVATURE`): a corner of the task, and the poses beside it."""
+    if plan.neighbor_turn is None or len(plan.neighbor_turn) != n:
+        return np.zeros(n, dtype=bool)
+    turn = (plan.neighbor_turn > WALK_CORNER_CURVATURE).astype(float)
+    return gaussian_filter1d(turn, 1.0) > 0.05
 
 
 class _Polyline:
@@ -97,7 +131,7 @@ def smooth_walk(
     after the walk so that it is symmetric in time. Timing is recomputed from the
     demonstrated speeds.
     """
-    from scipy.ndimage import gaussian_filter1d, maximum_filter1d
+    from scipy.ndimage import maximum_filter1d
 
     Q0 = np.asarray(plan.configurations, dtype=np.float64)
     n = len(Q0)
@@ -108,13 +142,10 @@ def smooth_walk(
     tool0 = np.asarray(robot.tool_positions(Q0), dtype=np.float64)
     path = _Polyline(tool0)
     cap = np.clip(_spread(plan, n), tolerance, max_shift)
-    corner = np.zeros(n, dtype=bool)
-    if plan.neighbor_turn is not None and len(plan.neighbor_turn) == n:
-        # where the demonstrations themselves turn sharply (a corner of the task, not a
-        # kink of the walk) a pose keeps within ``tolerance`` of where the walk put it:
-        # sliding along the walk's chords there would cut the corner
-        turn = (plan.neighbor_turn > WALK_CORNER_CURVATURE).astype(float)
-        corner = gaussian_filter1d(turn, 1.0) > 0.05
+    # where the demonstrations themselves turn sharply (a corner of the task, not a kink
+    # of the walk) a pose keeps within ``tolerance`` of where the walk put it: sliding
+    # along the walk's chords there would cut the corner
+    corner = _task_corners(plan, n)
     pose_unsafe_before = (np.zeros(n, dtype=bool) if grid is None
                           else ~grid.poses_safe(robot, Q0))
     unsafe_before = (np.zeros(n - 1, dtype=bool) if grid is None
@@ -151,12 +182,15 @@ def smooth_walk(
     return plan.retimed(robot, Q)
 
 
-def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid) -> Plan:
+def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
+           demo_tools: Sequence[np.ndarray] | None = None) -> Plan:
     """The smoother of two safe smoothings of a finished walk: `follow_consensus` (toward
     the demonstrations' local consensus, inside their spread and the grid's corridors)
     and `smooth_walk` (a smoothing spline held near the walk). Both keep every pose and
     segment in the occupancy grid and the ends fixed; the one with the lower mean
-    curvature of the tool path (SPEC 7) is returned."""
+    curvature of the tool path (SPEC 7) is returned, then smoothed further inside the
+    demonstrations' spread (`smooth_across_scales`) given their tool paths
+    ``demo_tools`` (the plan's `Plan.followed_demos` index them)."""
     a = follow_consensus(plan, robot, grid)
     b = smooth_walk(plan, robot, grid)
     from pbd_core.metrics import curvature_stats
@@ -164,7 +198,122 @@ def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid) -> Plan:
     def mean_k(p: Plan) -> float:
         return float(curvature_stats(p.tool_positions)["mean"])
 
-    return _split_unsafe_segments(a if mean_k(a) <= mean_k(b) else b, robot, grid)
+    out = a if mean_k(a) <= mean_k(b) else b
+    if demo_tools is not None:
+        out = smooth_across_scales(out, robot, grid, demo_tools)
+    return _split_unsafe_segments(out, robot, grid)
+
+
+def smooth_across_scales(
+    plan: Plan,
+    robot: Robot,
+    grid: OccupancyGrid | None,
+    demo_tools: Sequence[np.ndarray],
+    *,
+    scales: Sequence[float] = SCALES,
+    slope: float = SCALE_SLOPE,
+    rounds: int = SCALE_ROUNDS,
+    passes: int = SCALE_PASSES,
+) -> Plan:
+    """Smooth the tool path of a finished plan as widely as the demonstrations allow,
+    pose by pose (the "other cost functions" of thesis sec. 6.3, after the walk).
+
+    The tool path is smoothed by a Gaussian along it at each width of ``scales`` (its
+    ends held: the path is mirrored through them) and the configurations follow it with
+    the tool orientation held (`consensus.lift_to_tool_path`). Each pose takes the
+    widest width at which it and every narrower one stay in the occupancy grid, no
+    farther outside the local spread of the demos the plan followed
+    (`metrics.LocalSpread`) than the input pose, and across no turn of the path
+    sharper than `SCALE_TURN`; the width then changes along the path by at most one of
+    ``scales`` per ``slope`` steps, and between two widths the tool points are blended.
+    Where the blended plan fails a check (a pose, a segment, the spread) the widths
+    around the failure narrow and it is tried again, up to ``rounds`` times, after which
+    the pass keeps its input. Each of ``passes`` starts from the result of the one
+    before, held to the same spread as the input plan. The ends stay fixed, the task's
+    sharp turns (`WALK_CORNER_CURVATURE`) are left as they are, and a pose or segment
+    already unsafe in the input is not held against the result. For a robot seen from a
+    task frame the demos' tool paths lie in another frame: the plan is returned as it
+    is. Timing is recomputed from the demonstrated speeds.
+    """
+    Q0 = np.asarray(plan.configurations, dtype=np.float64)
+    n = len(Q0)
+    followed = [np.asarray(demo_tools[j], dtype=np.float64) for j in plan.followed_demos()]
+    if n < 8 or grid is None or not followed or robot.task_frame is not None:
+        return plan
+    lower = np.asarray(robot.lower, dtype=np.float64)
+    upper = np.asarray(robot.upper, dtype=np.float64)
+    spread = LocalSpread(followed)
+    allowed = np.maximum(spread.excesses(robot.tool_positions(Q0)), 0.0)
+    pose_unsafe_before = ~grid.poses_safe(robot, Q0)
+    segment_safe_before = grid.segment_safe(robot, Q0[:-1], Q0[1:])
+    corners = _task_corners(plan, n)
+    index = np.arange(n)
+
+    def poses_pass(Q: np.ndarray) -> np.ndarray:
+        ok = spread.within(robot.tool_positions(Q), allowed)
+        return ok & (grid.poses_safe(robot, Q) | pose_unsafe_before)
+
+    def one_pass(Q_in: np.ndarray) -> np.ndarray | None:
+        steps = tool_move_steps(robot, Q_in)
+
+        def lift(X: np.ndarray) -> np.ndarray:
+            Q = lift_to_tool_path(robot, Q_in, steps, X, lower, upper, iters=3)
+            Q[[0, -1]] = Q_in[[0, -1]]
+            return Q
+
+        X_in = np.asarray(robot.tool_positions(Q_in), dtype=np.float64)
+        paths = np.stack([X_in] + [_smooth_fixed_ends(X_in, w) for w in scales])
+        width = np.zeros(n)  # index into ``paths``
+        for k in range(1, len(paths)):
+            ok = poses_pass(lift(paths[k])) & _turn_within(X_in, math.ceil(2 * scales[k - 1]))
+            width[ok & (width == k - 1)] = k
+        width[corners] = 0
+        for _ in range(int(rounds)):
+            # the widest widths that change by at most one rung per ``slope`` steps
+            w = np.min(width[None, :] + np.abs(index[:, None] - index[None, :]) / slope, axis=1)
+            w[[0, -1]] = 0.0
+            lo = np.minimum(np.floor(w).astype(np.int64), len(paths) - 1)
+            hi = np.minimum(lo + 1, len(paths) - 1)
+            f = (w - lo)[:, None]
+            Q = lift((1.0 - f) * paths[lo, index] + f * paths[hi, index])
+            bad = ~poses_pass(Q)
+            seg = ~grid.segment_safe(robot, Q[:-1], Q[1:]) & segment_safe_before
+            bad[:-1] |= seg
+            bad[1:] |= seg
+            if not bad.any():
+                return Q
+            width = np.where(bad, np.maximum(np.ceil(w) - 2.0, 0.0),
+                             np.minimum(width, np.ceil(w)))
+        return None
+
+    Q = Q0
+    for _ in range(int(passes)):
+        out = one_pass(Q)
+        if out is None:
+            break
+        Q = out
+    return plan if Q is Q0 else plan.retimed(robot, Q)
+
+
+def _turn_within(X: np.ndarray, m: int) -> np.ndarray:
+    """Per point of the path ``X`` (n, 3), whether it turns by at most `SCALE_TURN`
+    between the chords from the point ``m`` before and to the point ``m`` after."""
+    n = len(X)
+    i = np.arange(n)
+    a = X - X[np.maximum(i - m, 0)]
+    b = X[np.minimum(i + m, n - 1)] - X
+    dot = np.einsum("ij,ij->i", a, b)
+    norm = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    return dot >= math.cos(math.radians(SCALE_TURN)) * norm
+
+
+def _smooth_fixed_ends(X: np.ndarray, width: float) -> np.ndarray:
+    """``X`` (n, d) smoothed by a Gaussian of ``width`` samples, its ends held: the path
+    is mirrored through each end point before filtering."""
+    n = len(X)
+    pad = min(int(4 * width) + 1, n - 1)
+    ext = np.concatenate([2.0 * X[0] - X[pad:0:-1], X, 2.0 * X[-1] - X[-2 : -pad - 2 : -1]])
+    return gaussian_filter1d(ext, width, axis=0, mode="nearest", truncate=4.0)[pad : pad + n]
 
 
 def _split_unsafe_segments(plan: Plan, robot: Robot, grid: OccupancyGrid, levels: int = 3) -> Plan:

@@ -381,3 +381,41 @@ def test_checking_the_walk_in_batches_gives_the_walk_checked_step_by_step(
     np.testing.assert_array_equal(batched.configurations, stepwise.configurations)
     poses, segments = s.model.grid.path_safe(s.model.robot, batched.configurations)
     assert poses.all() and segments.all()
+
+
+def _touch_misses(X: np.ndarray, touch_points: np.ndarray) -> np.ndarray:
+    """Per touch point, how close (m) the tool path ``X`` comes to it."""
+    return np.min(np.linalg.norm(X[:, None] - touch_points[None], axis=2), axis=0)
+
+
+@pytest.mark.slow
+def test_smoothing_across_scales_removes_the_wobble_and_keeps_the_touches() -> None:
+    """`smooth_across_scales` smooths as widely as the demonstrations' spread and the grid
+    allow: on the novice artist set the plan from demo_000 (the demo with a detour) turns
+    at least a quarter less than without it, stays in the known-safe space, no farther
+    outside its demos' spread, with the same ends; on the novice bumper set, whose plans
+    go out to each touch point and back, every touch is reached as closely as without
+    it."""
+    from pbd_core.smoothing import smooth
+
+    for name, demo in (("artist", "demo_000"), ("bumper", "demo_001")):
+        s = novice(name)
+        m, robot = s.model, s.model.robot
+        raw = s.plan_from(demo, smooth=False)
+        before = smooth(raw, robot, m.grid)
+        after = smooth(raw, robot, m.grid, s.tool)
+        poses, segments = m.grid.path_safe(robot, after.configurations)
+        assert poses.all() and segments.all(), name
+        np.testing.assert_array_equal(after.configurations[[0, -1]],
+                                      before.configurations[[0, -1]])
+        followed = [s.tool[j] for j in after.followed_demos()]
+        assert metrics.spread_excess(after.tool_positions, followed) <= max(
+            metrics.spread_excess(before.tool_positions, followed), 0.0) + 1e-9, name
+        k_before = metrics.curvature_stats(before.tool_positions)["mean"]
+        k_after = metrics.curvature_stats(after.tool_positions)["mean"]
+        if name == "artist":
+            assert k_after < 0.75 * k_before, (k_before, k_after)
+        else:
+            touch = np.array(s.gt["extra"]["touch_points"])
+            assert np.all(_touch_misses(after.tool_positions, touch)
+                          <= _touch_misses(before.tool_positions, touch) + 5e-4)

@@ -13,6 +13,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from pbd_core.demonstration import true_runs
 from pbd_core.errors import PlanningError
 from pbd_core.neighbor_graph import NeighborGraph
 from pbd_core.protocols import Robot
@@ -305,4 +306,25 @@ def retraces(points: np.ndarray, offsets: np.ndarray, d_u: float) -> np.ndarray:
                 elif c < -0.5 * len(run):
                     opposite += 1
             out[lo + k] = opposite > same
+        _mark_repasses(X, out[lo:hi], r)
     return out
+
+
+def _mark_repasses(X: np.ndarray, marked: np.ndarray, r: float) -> None:
+    """Mark, in place, where a demo ``X`` going forward again after a backtrack (a
+    ``marked`` run) passes over the ground it covered before it: up to its point nearest
+    where it turned back (within ``r``), so that a walk skipping the backtrack goes on
+    from there instead of stepping back to where the backtrack ended."""
+    n = len(X)
+    runs = true_runs(marked)
+    for a, b in runs:
+        if a == 0 or b >= n:
+            continue
+        d = np.linalg.norm(X[b:] - X[a - 1], axis=1)
+        close = np.flatnonzero(d <= r)
+        if close.size == 0 or close[0] == 0:
+            continue
+        j = int(close[0])
+        while j + 1 < len(d) and d[j + 1] < d[j]:
+            j += 1
+        marked[b : b + j] = True

@@ -52,9 +52,11 @@ a pass keeps its input."""
 SCALE_PASSES = 2
 """Passes of `smooth_across_scales`, each from the result of the one before."""
 SCALE_TURN = 90.0
-"""Largest turn (deg) of the tool path across a width of `smooth_across_scales` (between
-the chords to the poses two widths before and after): a wider Gaussian would pull the
-path in at a reversal or a sharp corner of the task (a touch, out and back)."""
+"""Largest turn (deg) of the plan and of most of the demonstrations near it across a
+width of `smooth_across_scales` (between the chords to the points two widths before and
+after): a wider Gaussian would pull the path in at a reversal or a sharp corner of the
+task (a touch, out and back). Where only the plan or one demo turns back (a backtrack
+the walk followed) it is smoothed away."""
 
 
 def _spread(plan: Plan, n: int) -> np.ndarray:
@@ -223,9 +225,10 @@ def smooth_across_scales(
     the tool orientation held (`consensus.lift_to_tool_path`). Each pose takes the
     widest width at which it and every narrower one stay in the occupancy grid, no
     farther outside the local spread of the demos the plan followed
-    (`metrics.LocalSpread`) than the input pose, and across no turn of the path
-    sharper than `SCALE_TURN`; the width then changes along the path by at most one of
-    ``scales`` per ``slope`` steps, and between two widths the tool points are blended.
+    (`metrics.LocalSpread`) than the input pose, and across no turn of the task
+    (`SCALE_TURN`: the plan and most demos near it turn back); the width then changes
+    along the path by at most one of ``scales`` per ``slope`` steps, and between two
+    widths the tool points are blended.
     Where the blended plan fails a check (a pose, a segment, the spread) the widths
     around the failure narrow and it is tried again, up to ``rounds`` times, after which
     the pass keeps its input. Each of ``passes`` starts from the result of the one
@@ -263,9 +266,13 @@ def smooth_across_scales(
 
         X_in = np.asarray(robot.tool_positions(Q_in), dtype=np.float64)
         paths = np.stack([X_in] + [_smooth_fixed_ends(X_in, w) for w in scales])
+        nearest = [tree.query(X_in) for tree in spread.trees]
         width = np.zeros(n)  # index into ``paths``
         for k in range(1, len(paths)):
-            ok = poses_pass(lift(paths[k])) & _turn_within(X_in, math.ceil(2 * scales[k - 1]))
+            m = math.ceil(2 * scales[k - 1])
+            # a turn of the task: the plan and most of the demos near it turn there
+            ok = poses_pass(lift(paths[k])) & (
+                _turn_within(X_in, m) | _demos_turn_within(nearest, spread, m))
             width[ok & (width == k - 1)] = k
         width[corners] = 0
         for _ in range(int(rounds)):
@@ -303,8 +310,34 @@ def _turn_within(X: np.ndarray, m: int) -> np.ndarray:
     a = X - X[np.maximum(i - m, 0)]
     b = X[np.minimum(i + m, n - 1)] - X
     dot = np.einsum("ij,ij->i", a, b)
-    norm = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
-    return dot >= math.cos(math.radians(SCALE_TURN)) * norm
+    return dot >= math.cos(math.radians(SCALE_TURN)) * np.linalg.norm(a, axis=1) * (
+        np.linalg.norm(b, axis=1))
+
+
+def _demos_turn_within(nearest: Sequence[tuple[np.ndarray, np.ndarray]],
+                       spread: LocalSpread, m: int) -> np.ndarray:
+    """Per plan point, whether the demonstrations near it (within the spread's reach) do
+    not turn there: fewer than half of them turn by more than `SCALE_TURN` (between the
+    chords to their own points ``m`` before and after) within ``m`` of their point
+    nearest the plan's (``nearest``: per demo, the distance and index of that point). A
+    turn of the task (a touch, out and back) is one all the demos make; one demo's
+    backtrack is not."""
+    from scipy.ndimage import maximum_filter1d
+
+    cos_turn = math.cos(math.radians(SCALE_TURN))
+    turning = np.zeros(len(nearest[0][0]))
+    near = np.zeros_like(turning)
+    for D, (dist, t) in zip(spread.demos, nearest, strict=True):
+        i = np.arange(len(D))
+        a = D - D[np.maximum(i - m, 0)]
+        b = D[np.minimum(i + m, len(D) - 1)] - D
+        dot = np.einsum("ij,ij->i", a, b)
+        turns = dot < cos_turn * np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+        turns = maximum_filter1d(turns, 2 * m + 1)
+        local = dist <= spread.reach
+        turning += local & turns[t]
+        near += local
+    return 2.0 * turning < np.maximum(near, 1.0)
 
 
 def _smooth_fixed_ends(X: np.ndarray, width: float) -> np.ndarray:

@@ -342,14 +342,17 @@ def test_novice_plans_reach_the_goal_safely_on_their_branch() -> None:
 
 
 @pytest.mark.slow
-def test_novice_plans_recover_the_task_not_the_wobble() -> None:
-    """On the novice perturbation set the plans shed the demonstrations' retraces and
-    wobble: at least 10 % shorter than the demos, within 6 % of each demo's noise-free
-    path, and at least half-way from the demos' mean curvature to the noise-free paths'."""
+@pytest.mark.parametrize(("name", "recovery"), [("perturbation", 0.85), ("gap", 0.7)])
+def test_novice_plans_recover_the_task_not_the_wobble(name: str, recovery: float) -> None:
+    """On the novice perturbation and gap sets (backtracks, drift, hesitations) the plans
+    shed the demonstrations' retraces and wobble: at least 10 % shorter than the demos,
+    none longer than its demo's noise-free path plus 2 % (a walk that stepped back to
+    where a backtrack ended was 4-6 % longer), and most of the way from the demos' mean
+    curvature to the noise-free paths'."""
     from pbd_core.scenarios import nominal_paths
 
-    s = novice("perturbation")
-    noms = nominal_paths("perturbation", seed=s.gt["seed"], teacher="novice")
+    s = novice(name)
+    noms = nominal_paths(name, seed=s.gt["seed"], teacher="novice")
     demo_len = np.mean([metrics.path_length(p) for p in s.tool])
     demo_k = np.mean([metrics.curvature_stats(p)["mean"] for p in s.tool])
     free_k = np.mean([metrics.curvature_stats(p)["mean"] for p in noms])
@@ -358,9 +361,9 @@ def test_novice_plans_recover_the_task_not_the_wobble() -> None:
         plan = s.plan_from(demo)
         lengths.append(metrics.path_length(plan.tool_positions))
         ks.append(metrics.curvature_stats(plan.tool_positions)["mean"])
-        assert lengths[-1] <= 1.06 * metrics.path_length(noms[i]), demo
+        assert lengths[-1] <= 1.02 * metrics.path_length(noms[i]), demo
     assert np.mean(lengths) <= 0.9 * demo_len
-    assert (demo_k - np.mean(ks)) / (demo_k - free_k) >= 0.5
+    assert (demo_k - np.mean(ks)) / (demo_k - free_k) >= recovery
 
 
 def test_checking_the_walk_in_batches_gives_the_walk_checked_step_by_step(

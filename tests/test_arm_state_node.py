@@ -21,7 +21,14 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from live_suite import call_when_fresh, driving
+from live_suite import (
+    call_when_fresh,
+    driving,
+    recorded_so_far,
+    wait_matched,
+    wait_streaming,
+    wait_until,
+)
 from model_edits import half_swept
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -29,6 +36,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from pbd_msgs_py.read import iter_demo_dirs
 from pbd_nodes import service
+from pbd_nodes.arm import SPEED_BASELINE
 from pbd_nodes.clients import OnDemandSubscription, SpinningNode
 from pbd_nodes.launcher import Launcher, domain_id_for, ros_env
 from pbd_nodes.qos import COMMAND_QOS, JOINT_STATES_QOS
@@ -79,6 +87,7 @@ class Streamer:
         self.client, self.names = client, names
         self.pose: Callable[[float], np.ndarray] = lambda _t: np.zeros(len(names))
         self._run = threading.Event()
+        self._lock = threading.Lock()  # held while a message is made and sent
         self._quit = False
         self.sent = 0
         self._thread = threading.Thread(target=self._loop, daemon=True)
@@ -87,22 +96,28 @@ class Streamer:
     def _loop(self) -> None:
         t0 = time.monotonic()
         while not self._quit:
-            if self._run.is_set():
-                self.sent += 1
-                msg = JointState()
-                msg.header.stamp = self.client.node.get_clock().now().to_msg()
-                msg.name = list(self.names)
-                msg.position = [float(v) for v in self.pose(time.monotonic() - t0)]
-                self.pub.publish(msg)
-            time.sleep(0.01)
+            with self._lock:
+                if self._run.is_set():
+                    self.sent += 1
+                    msg = JointState()
+                    msg.header.stamp = self.client.node.get_clock().now().to_msg()
+                    msg.name = list(self.names)
+                    msg.position = [float(v) for v in self.pose(time.monotonic() - t0)]
+                    self.pub.publish(msg)
+            time.sleep(0.01)  # the 100 Hz period
 
     def stream(self, pose: Callable[[float], np.ndarray]) -> None:
-        self.pose = pose
-        self._run.set()
-        time.sleep(0.5)
+        """Stream ``pose`` until the nodes' readers have matched this publisher and hold
+        twice the speed baseline of it (a speed measured then is the new stream's)."""
+        with self._lock:
+            self.pose = pose
+            self._run.set()
+        wait_streaming(self.client, self.pub, span=2 * SPEED_BASELINE)
 
     def stop(self) -> None:
-        self._run.clear()
+        """Stop streaming; `sent` is final once this returns."""
+        with self._lock:
+            self._run.clear()
 
     def close(self) -> None:
         self._quit = True
@@ -138,7 +153,7 @@ def test_plans_only_from_fresh_joint_states_of_an_arm_at_rest(
         ok, msg = client.call("/planner/plan")
         assert ok and "planned" in msg, msg  # reordered names and an extra joint map by name
         streamer.stop()
-        time.sleep(1.0)
+        time.sleep(1.0)  # the newest joint state grows older than joint_state_max_age (0.25 s)
         ok, msg = client.call("/planner/plan")
         assert not ok, msg
         assert "s old" in msg and "joint_state_max_age=0.25" in msg, msg
@@ -174,7 +189,7 @@ def test_an_answer_is_taken_only_for_a_question_that_was_shown(
         ok, msg = client.call("/teacher_query/prefer_a")
         assert not ok and "call /teacher_query/ask first" in msg, msg
         streamer.stop()
-        time.sleep(1.0)
+        time.sleep(1.0)  # the newest joint state grows older than joint_state_max_age (0.25 s)
         ok, msg = client.call("/teacher_query/ask")
         assert not ok and "s old" in msg, msg
     finally:
@@ -186,7 +201,9 @@ def test_best_effort_joint_states_reach_the_planner(planner: tuple[SpinningNode,
     q0 = model.start_of(model.demo_names[1])
     streamer = Streamer(client, list(model.robot.joint_names), BEST_EFFORT)
     try:
-        time.sleep(1.0)  # the earlier reliable publisher's last sample has gone stale
+        # an earlier publisher's last sample grows older than joint_state_max_age (0.25 s):
+        # only this best-effort stream can make the plan below succeed
+        time.sleep(1.0)
         streamer.stream(lambda _t: q0)
         ok, msg = client.call("/planner/plan")
         assert ok and "planned" in msg, msg
@@ -199,14 +216,20 @@ def test_a_best_effort_publisher_is_recorded_without_loss(
     client, model = planner
     streamer = Streamer(client, list(model.robot.joint_names), BEST_EFFORT)
     try:
-        time.sleep(2.0)  # the recorder sees a best-effort publisher and subscribes to match
+        # the recorder sees a best-effort publisher and subscribes to match (its reader of
+        # reliable samples cannot receive it); nothing may be sent before that reader matched
+        wait_matched(client, streamer.pub, ready=lambda infos: any(
+            i.node_name.startswith("recorder")
+            and i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos),
+            what="the recorder did not subscribe best effort to match the publisher")
         ok, msg = client.call("/recorder/start")
         assert ok, msg
         streamer.stream(lambda t: model.start_of(model.demo_names[0]) + 0.01 * t)
-        time.sleep(1.5)
+        time.sleep(1.5)  # a 1.5 s recording of the 100 Hz stream
         streamer.stop()
         sent = streamer.sent
-        time.sleep(0.3)
+        wait_until(lambda: recorded_so_far(client.call("/recorder/start")[1]) >= sent, 10.0,
+                   f"the recorder did not take the {sent} messages sent", period=0.1)
         ok, msg = client.call("/recorder/stop")
         assert ok and f"with {sent} messages" in msg, (sent, msg)
     finally:
@@ -268,9 +291,13 @@ def test_execute_false_never_moves_the_arm(tmp_path: Path) -> None:
         for value in ("false", "true", 1):
             ok, _ = _set_parameter(client, "planner", "execute", value)
             assert not ok
+        # the check below for no command means something only once the planner's command
+        # publisher reaches this subscription
+        wait_until(lambda: commands.sub.get_publisher_count() > 0, 10.0,
+                   "the planner's /wam/command publisher did not reach the test")
         ok, msg = call_when_fresh(client, "/planner/plan")  # execute is false: never moves
         assert ok and "published on /plan/joint_trajectory" in msg, msg
-        time.sleep(0.5)
+        time.sleep(0.5)  # time for a command the call sent to arrive (there must be none)
         assert len(commands) == 0
         last = np.asarray(joints.wait(timeout=5.0, start=len(joints)).position, float)
         np.testing.assert_allclose(last, q0, atol=1e-12)
@@ -286,7 +313,7 @@ def test_execute_false_never_moves_the_arm(tmp_path: Path) -> None:
         ok, msg = call_when_fresh(client, "/planner/plan")
         assert not ok and "stops short of the goal" in msg, msg
         assert "nothing published or executed" in msg, msg
-        time.sleep(0.5)
+        time.sleep(0.5)  # time for a command or plan the call sent to arrive (none)
         assert len(commands) == 0 and len(plans) == seen
         shutil.rmtree(bag_dir / "model")
         (tmp_path / "full").rename(bag_dir / "model")

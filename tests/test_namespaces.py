@@ -15,6 +15,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
+from live_suite import wait_streaming
 from sensor_msgs.msg import JointState
 
 from pbd_msgs_py.read import iter_demo_dirs, read_demonstration
@@ -71,12 +72,12 @@ def test_two_namespaced_suites_do_not_cross(tmp_path: Path) -> None:
                 while not stop.is_set():
                     msg.header.stamp = client.node.get_clock().now().to_msg()
                     pub.publish(msg)
-                    time.sleep(0.01)
+                    time.sleep(0.01)  # the 100 Hz period
 
             streamer = threading.Thread(target=stream, daemon=True)
             streamer.start()
             try:
-                time.sleep(0.5)
+                wait_streaming(client, pub)  # /arm1's planner and recorder receive it
                 ok, msg = client.call("/arm1/planner/plan", 120.0)
                 assert ok and "planned" in msg, msg
                 ok, msg = client.call("/arm2/planner/plan", 120.0)

@@ -10,7 +10,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +22,7 @@ from scipy.spatial import cKDTree
 
 pytest.importorskip("rclpy")
 
-from live_suite import call_when_fresh, driving, move_arm
+from live_suite import call_when_fresh, driving, move_arm, wait_at_rest
 from nav_msgs.msg import Path as PathMsg
 from trajectory_msgs.msg import JointTrajectory
 
@@ -228,7 +227,7 @@ def test_live_learner_and_planner_match_the_cli(
     for name in STARTS:
         expected = ref.plans[name]
         move_arm(suite.client, names, ref.model.start_of(name))
-        time.sleep(0.3)
+        wait_at_rest(suite.client)  # the planner then measures no speed
         seen_t, seen_p = len(trajs), len(paths)
         ok, msg = suite.call("/planner/plan")
         assert ok, msg

@@ -20,6 +20,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
+from live_suite import recorded_so_far, wait_until
 from rosbags.rosbag2 import Reader
 
 from pbd_core.errors import BagError
@@ -75,15 +76,22 @@ def stored(bag: Path) -> tuple[np.ndarray, list[str]]:
     return np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for _, m in msgs]), notes
 
 
+def flushed(bag: Path) -> int:
+    """Messages readable in ``bag`` while the recorder writes it (0 before its first chunk
+    reaches the disk)."""
+    try:
+        return len(stored(bag)[0])
+    except (BagError, OSError):
+        return 0
+
+
 def wait_ready(node: Launched, timeout: float = 60.0) -> None:
-    """Wait for the node's "ready" log line, then for discovery to settle (a restarted
-    server's old endpoints linger in the graph, so wait_for_service alone is not enough)."""
+    """Wait for the node's "ready" log line."""
     deadline = time.monotonic() + timeout
     while "ready:" not in node.log_path.read_text(errors="replace"):
         assert node.process.poll() is None, node.log_path.read_text()
         assert time.monotonic() < deadline, f"{node.name} not ready"
         time.sleep(0.1)
-    time.sleep(1.5)
 
 
 class Rig:
@@ -113,7 +121,21 @@ class Rig:
         self.caller.close()  # a fresh client matches the new server at once
         self.caller = SpinningNode(f"reliability_caller{len(self.launcher.nodes)}",
                                    self.launcher.domain_id)
-        assert self.caller.triggers.wait_for("/recorder/start", 30.0)
+        assert self.caller.triggers.wait_for("/recorder/start", 30.0), \
+            "the restarted recorder does not serve /recorder/start"
+
+    def recorded(self) -> int:
+        """Messages in the running recording so far (-1 when none runs; a start call
+        during a recording changes nothing)."""
+        return recorded_so_far(self.call("/recorder/start")[1])
+
+    def wait_ended(self, timeout: float = 15.0) -> None:
+        """Wait until the recorder says the running recording has ended."""
+        def ended() -> bool:
+            ok, msg = self.call("/recorder/start")
+            return not ok and "ended" in msg
+
+        wait_until(ended, timeout, "the recording did not end", period=0.1)
 
     def set_params(self, node: str, **values: Any) -> None:
         from rcl_interfaces.srv import SetParameters
@@ -197,7 +219,9 @@ def test_sigkill_mid_demonstration_loses_at_most_the_last_flush(rig: Rig) -> Non
     rig.restart_recorder()
     ok, msg = rig.call("/recorder/start")
     assert ok and "demo_001" in msg, msg
-    time.sleep(1.0)  # the new recorder may discover the arm's publisher a moment after start
+    # the new recorder may discover the arm's publisher a moment after start
+    wait_until(lambda: rig.recorded() > 100, 30.0,
+               "the restarted recorder did not record 100 messages", period=0.1)
     ok, msg = rig.call("/recorder/stop")
     assert ok, msg
     assert (rig.bag_dir / "demo_001" / "metadata.yaml").is_file()
@@ -253,7 +277,7 @@ def test_duration_and_size_limits_end_the_recording_and_keep_it(rig: Rig) -> Non
         rig.set_params("recorder", max_duration=0.0, max_bag_size=0.02)
         ok, msg = rig.call("/recorder/start")
         assert ok, msg
-        time.sleep(1.5)
+        rig.wait_ended()
         ok, msg = rig.call("/recorder/stop")
         assert not ok and "size limit max_bag_size=0.02 MB" in msg, msg
         bag = iter_demo_dirs(rig.bag_dir)[-1]
@@ -276,12 +300,13 @@ def test_disk_full_reports_failure_and_keeps_what_was_written(rig: Rig) -> None:
         rig.set_params("recorder", bag_dir=str(mnt / "bags"))
         ok, msg = rig.call("/recorder/start")
         assert ok, msg
-        time.sleep(1.3)  # a few chunks reach the disk
+        wait_until(lambda: flushed(mnt / "bags" / "demo_000") > 0, 15.0,
+                   "no chunk of the recording reached the disk", period=0.1)
         fh = (mnt / "filler").open("wb", buffering=0)
         with pytest.raises(OSError), contextlib.closing(fh):
             while True:
                 fh.write(b"\0" * 4096)
-        time.sleep(1.0)  # the next chunk flush meets the full disk
+        rig.wait_ended()  # the next chunk flush meets the full disk
         ok, msg = rig.call("/recorder/stop")
         assert not ok and "No space left on device" in msg, msg
         kept = int(msg.split("kept the ")[1].split()[0])
@@ -297,7 +322,8 @@ def test_disk_full_reports_failure_and_keeps_what_was_written(rig: Rig) -> None:
         assert report.total == len(got)
         ok, msg = rig.call("/recorder/start")
         assert ok and "demo_001" in msg, msg
-        time.sleep(0.3)
+        wait_until(lambda: rig.recorded() > 0, 15.0, "nothing was recorded into demo_001",
+                   period=0.1)
         ok, msg = rig.call("/recorder/stop")
         assert ok, msg
         (rig.tmp / "diskfull.txt").write_text(f"kept {kept}, read {len(got)}\n")

@@ -19,6 +19,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
+from live_suite import wait_at_rest
 from trajectory_msgs.msg import JointTrajectory
 
 from pbd_core.model import TaskModel
@@ -57,7 +58,7 @@ class Rig:
     def _client(self) -> SpinningNode:
         c = SpinningNode(f"rel_driver{len(self.launcher.nodes)}", self.launcher.domain_id)
         for name in ("/learner/learn", "/planner/plan", "/teacher_query/ask"):
-            assert c.triggers.wait_for(name, 60.0), name
+            assert c.triggers.wait_for(name, 60.0), f"{name} does not answer"
         return c
 
     def call(self, service: str, timeout: float = 180.0) -> tuple[bool, str]:
@@ -72,9 +73,8 @@ class Rig:
                                                 name=f"{n}{len(self.launcher.nodes)}")
         for n in names:
             wait_ready(self.nodes[n])
-        time.sleep(1.5)
         self.client.close()  # fresh clients match the new servers at once
-        self.client = self._client()
+        self.client = self._client()  # returns once each service answers
         self.trajs = self.client.inbox(JointTrajectory, "/plan/joint_trajectory")
 
     def move_to_start(self, model: Any) -> None:
@@ -92,7 +92,7 @@ class Rig:
                                         stamp=time.time(), flavor="rclpy")
         pub.publish(traj)
         assert status.wait(lambda m: json.loads(m.data)["event"] == "done", timeout=30)
-        time.sleep(0.3)
+        wait_at_rest(self.client)  # the planner then measures no speed
 
     def plan(self) -> np.ndarray:
         start = len(self.trajs)
@@ -183,7 +183,7 @@ def test_answers_during_ask_are_refused_with_a_reason(rig: Rig) -> None:
         return rig.call("/teacher_query/ask", 240.0)
 
     def answer_early() -> None:
-        time.sleep(1.5)
+        time.sleep(1.5)  # answers sent 1.5 s into the ask, while it still runs
         during.append(rig.call("/teacher_query/prefer_a", 10.0))
         during.append(rig.call("/teacher_query/ask", 10.0))
 

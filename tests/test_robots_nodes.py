@@ -19,7 +19,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from live_suite import call_when_fresh, driving
+from live_suite import call_when_fresh, driving, wait_at_rest
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
@@ -64,7 +64,7 @@ def _answer_and_execute(client: SpinningNode, bag_dir: Path, robot: str) -> None
     assert ok, msg
     ok, msg = client.call("/sim_wam/go_to_start", 60.0)
     assert ok, msg
-    time.sleep(0.3)
+    wait_at_rest(client)  # the planner then measures no speed
     seen = len(trajs)
     ok, reply = client.call("/planner/plan", 240.0)
     assert ok and "reached the goal" in reply and "executed on the arm" in reply, reply
@@ -135,7 +135,7 @@ def test_panda_suite_refuses_another_robots_bags_and_joint_states(
             while not stop.is_set():
                 pub.publish(convert.joint_state(wam.joint_names, wam.mid_configuration,
                                                 time.time(), flavor="rclpy"))
-                time.sleep(0.01)
+                time.sleep(0.01)  # the 100 Hz period
 
         thread = threading.Thread(target=publish, daemon=True)
         thread.start()

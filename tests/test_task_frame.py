@@ -486,7 +486,10 @@ def test_teacher_query_node_shows_the_question_where_the_rig_is_now(
         assert not ok and f"cannot show question {q.id}" in msg and "no pose received" in msg, msg
         _set_string_param(client, "sim_wam", "rig", ",".join(map(str, HELD_OUT_PLACEMENT)))
         assert frames.wait(timeout=10.0) is not None, "no /pbd/task_frame from sim_wam"
-        time.sleep(0.5)
+        # eight detections (about 0.5 s at 15 Hz) for the mean the question is shown in; no
+        # command may be sent meanwhile
+        assert frames.wait(timeout=10.0, start=7) is not None, \
+            "sim_wam did not publish eight /pbd/task_frame poses"
         assert len(commands) == 0
         ok, msg = client.call("/teacher_query/ask", 180.0)
         found = re.search(r"in the task frame (\S+) \(x,y,z", msg)
@@ -503,7 +506,7 @@ def test_teacher_query_node_shows_the_question_where_the_rig_is_now(
             end = framed_true.tool_positions(Q[-1:])[0]
             assert np.linalg.norm(end - expected[key].tool_positions[-1]) < 0.005, key
         _set_string_param(client, "sim_wam", "rig", "")
-        time.sleep(1.5)
+        time.sleep(1.5)  # the last pose grows older than task_frame_max_age (1 s)
         ok, msg = client.call("/teacher_query/no_difference")
         assert not ok and "answer not recorded" in msg and "s old" in msg, msg
         answers = json.loads((bag_dir / "model" / "answers.json").read_text())

@@ -258,7 +258,7 @@ def test_unreachable_or_missing_task_frames_are_refused(suite: RigSuite) -> None
                     msg)
     assert not ok and far and float(far.group(1)) > 30.0, msg
     suite.launcher.stop(suite.sim)
-    time.sleep(2.5)
+    time.sleep(2.5)  # the last pose grows older than task_frame_max_age (2 s)
     ok, msg = suite.call("/planner/plan", 60.0)
     assert not ok and "s old" in msg and "not being detected" in msg, msg
     suite.launcher.stop(suite.planner)
@@ -270,8 +270,9 @@ def test_unreachable_or_missing_task_frames_are_refused(suite: RigSuite) -> None
         assert suite.planner.process.poll() is None, suite.planner.log_path.read_text()
         assert time.monotonic() < deadline
         time.sleep(0.2)
-    suite.client.triggers.forget("/planner/plan")
-    time.sleep(1.0)
+    suite.client.triggers.forget("/planner/plan")  # a new client finds the new server
+    assert suite.client.triggers.wait_for("/planner/plan", 30.0), \
+        "the restarted planner does not serve /planner/plan"
     ok, msg = suite.call("/planner/plan", 60.0)
     assert not ok and "no pose received yet" in msg, msg
     suite.launcher.nodes.remove(suite.sim)

@@ -22,7 +22,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from live_suite import driving
+from live_suite import driving, recorded_so_far, wait_until
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
@@ -266,7 +266,8 @@ def test_no_difference_runs_the_average_then_records(suite: Suite) -> None:
     suite.assert_arm_at(Q[-1], since=states, atol=1e-3)  # then the teacher takes over
     ok, msg = suite.call("/recorder/start")
     assert not ok and "already recording demo_006" in msg
-    time.sleep(0.3)
+    wait_until(lambda: recorded_so_far(suite.call("/recorder/start")[1]) > 0, 15.0,
+               "nothing was recorded into demo_006", period=0.1)
     ok, msg = suite.call("/recorder/stop")
     assert ok, msg
     found = re.search(r"wrote (\S+) with (\d+) messages", msg)

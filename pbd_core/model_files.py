@@ -26,6 +26,7 @@ import numpy as np
 from pbd_core.errors import ModelError, PbdError
 from pbd_core.files import read_bytes, read_json
 from pbd_core.occupancy import DEFAULT_MAX_VOXELS
+from pbd_core.protocols import Robot
 from pbd_core.questions import AnswerBook
 from pbd_core.tool_symmetry import TOOL_SYMMETRIES
 
@@ -48,7 +49,7 @@ class ModelFiles:
 
     config: dict[str, Any]
     """`LearnerConfig` fields."""
-    robot: Any
+    robot: Robot
     """The `RobotModel` it was learned on."""
     names: list[str]
     arrays: dict[str, np.ndarray]
@@ -216,7 +217,7 @@ def check_arrays(path: Path, arrays: Mapping[str, np.ndarray], config: Mapping[s
                         f"({len(names)}, 4, 4)")
 
 
-def read_model(path: Path, make_robot: Callable[[str, float | None], Any]) -> ModelFiles:
+def read_model(path: Path, make_robot: Callable[[str, float | None], Robot]) -> ModelFiles:
     """Read and check the model directory ``path``; ``make_robot(name, tool_offset)``
     builds the robot the model was learned on (`RobotModel.from_name`)."""
     meta_path = path / "model.json"

@@ -39,7 +39,7 @@ pass is bounded by the same caps around the unsmoothed plan."""
 WALK_CORNER_CURVATURE = 60.0
 """Curvature (1/m) of the demonstrated tool paths above which `smooth_walk` treats a
 turn as part of the task (e.g. a maze corner) and moves the plan there by at most
-`SMOOTH_TOLERANCE`, and `smooth_across_scales` leaves it where it is."""
+`SMOOTH_TOLERANCE`."""
 SCALES = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)
 """Widths (plan steps, the sigma of a Gaussian along the tool path) at which
 `smooth_across_scales` smooths, each tried where the narrower ones pass."""
@@ -232,9 +232,10 @@ def smooth_across_scales(
     Where the blended plan fails a check (a pose, a segment, the spread) the widths
     around the failure narrow and it is tried again, up to ``rounds`` times, after which
     the pass keeps its input. Each of ``passes`` starts from the result of the one
-    before, held to the same spread as the input plan. The ends stay fixed, the task's
-    sharp turns (`WALK_CORNER_CURVATURE`) are left as they are, and a pose or segment
-    already unsafe in the input is not held against the result. For a robot seen from a
+    before, held to the same spread as the input plan. The ends stay fixed; a sharp
+    turn of the task (a maze corner) is rounded as far as these checks allow, as the
+    demonstrations round it; and a pose or segment already unsafe in the input is not
+    held against the result. For a robot seen from a
     task frame the demos' tool paths lie in another frame: the plan is returned as it
     is. Timing is recomputed from the demonstrated speeds.
     """
@@ -249,7 +250,6 @@ def smooth_across_scales(
     allowed = np.maximum(spread.excesses(robot.tool_positions(Q0)), 0.0)
     pose_unsafe_before = ~grid.poses_safe(robot, Q0)
     segment_safe_before = grid.segment_safe(robot, Q0[:-1], Q0[1:])
-    corners = _task_corners(plan, n)
     index = np.arange(n)
 
     def poses_pass(Q: np.ndarray) -> np.ndarray:
@@ -274,7 +274,6 @@ def smooth_across_scales(
             ok = poses_pass(lift(paths[k])) & (
                 _turn_within(X_in, m) | _demos_turn_within(nearest, spread, m))
             width[ok & (width == k - 1)] = k
-        width[corners] = 0
         for _ in range(int(rounds)):
             # the widest widths that change by at most one rung per ``slope`` steps
             w = np.min(width[None, :] + np.abs(index[:, None] - index[None, :]) / slope, axis=1)

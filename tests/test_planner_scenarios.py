@@ -342,13 +342,17 @@ def test_novice_plans_reach_the_goal_safely_on_their_branch() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("name", "recovery"), [("perturbation", 0.85), ("gap", 0.7)])
-def test_novice_plans_recover_the_task_not_the_wobble(name: str, recovery: float) -> None:
-    """On the novice perturbation and gap sets (backtracks, drift, hesitations) the plans
-    shed the demonstrations' retraces and wobble: at least 10 % shorter than the demos,
-    none longer than its demo's noise-free path plus 2 % (a walk that stepped back to
-    where a backtrack ended was 4-6 % longer), and most of the way from the demos' mean
-    curvature to the noise-free paths'."""
+@pytest.mark.parametrize(("name", "recovery", "shorter"),
+                         [("perturbation", 0.85, 0.10), ("gap", 0.7, 0.10), ("maze", 0.65, 0.08)])
+def test_novice_plans_recover_the_task_not_the_wobble(name: str, recovery: float,
+                                                      shorter: float) -> None:
+    """On the novice perturbation, gap and maze sets (backtracks, drift, hesitations) the
+    plans shed the demonstrations' retraces and wobble: on average ``shorter`` than the
+    demos (the maze's noise-free paths are 9 % shorter than its demos), none longer than
+    its demo's noise-free path plus 2 % (a walk that stepped back to where a backtrack
+    ended was 4-6 % longer), and most of the way from the demos' mean curvature to the
+    noise-free paths' (in the maze, where the task is its corners, only once the plan
+    rounds them as the demos do, inside their spread and clear of the walls)."""
     from pbd_core.scenarios import nominal_paths
 
     s = novice(name)
@@ -362,7 +366,8 @@ def test_novice_plans_recover_the_task_not_the_wobble(name: str, recovery: float
         lengths.append(metrics.path_length(plan.tool_positions))
         ks.append(metrics.curvature_stats(plan.tool_positions)["mean"])
         assert lengths[-1] <= 1.02 * metrics.path_length(noms[i]), demo
-    assert np.mean(lengths) <= 0.9 * demo_len
+        assert s.unsafe(plan) == 0 and s.unsafe_segments(plan) == [], demo
+    assert np.mean(lengths) <= (1.0 - shorter) * demo_len
     assert (demo_k - np.mean(ks)) / (demo_k - free_k) >= recovery
 
 

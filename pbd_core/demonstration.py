@@ -117,18 +117,7 @@ class Demonstration:
                 raise DemonstrationError(f"{where}: {exc}") from None
             object.__setattr__(self, "task_frame", _frozen(frame))
         _check_joint_names(names, where)
-        if positions.ndim != 2 or positions.shape != (stamps.size, len(names)):
-            raise DemonstrationError(
-                f"{where}: positions have shape {positions.shape}, expected "
-                f"({stamps.size}, {len(names)}) for {stamps.size} stamps and {len(names)} joints"
-            )
-        if stamps.size < 2:
-            raise DemonstrationError(
-                f"{where}: {stamps.size} sample(s); a demonstration needs at least 2"
-            )
-        if not np.all(np.isfinite(stamps)):
-            raise DemonstrationError(f"{where}: stamps contain NaN or inf")
-        _check_finite(positions, names, where)
+        _check_samples(stamps, positions, names, where)
         if np.any(np.diff(stamps) <= 0.0):
             i = int(np.flatnonzero(np.diff(stamps) <= 0.0)[0])
             raise DemonstrationError(
@@ -167,19 +156,7 @@ class Demonstration:
         Q = np.asarray(positions, dtype=np.float64)
         if Q.ndim == 1 and len(names) == 1:
             Q = Q.reshape(-1, 1)
-        if Q.ndim != 2 or Q.shape != (t.size, len(names)):
-            raise DemonstrationError(
-                f"{where}: positions have shape {Q.shape}, expected ({t.size}, {len(names)}) "
-                f"for {t.size} stamps and {len(names)} joints"
-            )
-        if t.size < 2:
-            raise DemonstrationError(
-                f"{where}: {t.size} sample(s); a demonstration needs at least 2"
-            )
-        if not np.all(np.isfinite(t)):
-            i = int(np.flatnonzero(~np.isfinite(t))[0])
-            raise DemonstrationError(f"{where}: stamp of sample {i} is {t[i]}")
-        _check_finite(Q, names, where)
+        _check_samples(t, Q, names, where)
         out_notes = list(notes)
 
         back = np.flatnonzero(np.diff(t) < 0.0)
@@ -406,6 +383,22 @@ def _check_joint_names(names: tuple[str, ...], where: str) -> None:
         seen: set[str] = set()
         dups = sorted({n for n in names if n in seen or seen.add(n)})
         raise DemonstrationError(f"{where}: duplicated joint name(s) {', '.join(dups)}")
+
+
+def _check_samples(t: np.ndarray, Q: np.ndarray, names: Sequence[str], where: str) -> None:
+    """Raise `DemonstrationError` unless stamps ``t`` (N,) and positions ``Q`` (N, J) fit
+    ``names``, hold at least 2 samples and are finite."""
+    if Q.ndim != 2 or Q.shape != (t.size, len(names)):
+        raise DemonstrationError(
+            f"{where}: positions have shape {Q.shape}, expected ({t.size}, {len(names)}) "
+            f"for {t.size} stamps and {len(names)} joints"
+        )
+    if t.size < 2:
+        raise DemonstrationError(f"{where}: {t.size} sample(s); a demonstration needs at least 2")
+    if not np.all(np.isfinite(t)):
+        i = int(np.flatnonzero(~np.isfinite(t))[0])
+        raise DemonstrationError(f"{where}: stamp of sample {i} is {t[i]}")
+    _check_finite(Q, names, where)
 
 
 def _check_finite(Q: np.ndarray, names: tuple[str, ...], where: str) -> None:

@@ -49,7 +49,7 @@ a width that changes faster bends the path where it changes."""
 SCALE_ROUNDS = 8
 """Rounds of `smooth_across_scales` that narrow the width around failing poses before
 a pass keeps its input."""
-SCALE_PASSES = 2
+SCALE_PASSES = 4
 """Passes of `smooth_across_scales`, each from the result of the one before."""
 SCALE_TURN = 90.0
 """Largest turn (deg) of the plan and of most of the demonstrations near it across a

@@ -164,15 +164,17 @@ def _recovery_section(res: Mapping[str, Any]) -> list[str]:
     if "bumper" in res["scenarios"]:
         L += ["*bumper*: at each touch point the noise-free path goes down along the tool axis "
               "and comes back up exactly along itself, which Menger curvature scores 0 at the "
-              "turn; the demonstrations, and any plan that keeps within them, approach and "
-              "leave a touch point along slightly different lines, and a turn with a "
-              "millimetre of sideways offset scores several hundred 1/m at one or two points "
-              "(the spikes in the bumper figures' curvature panels). Mean curvature therefore "
-              "cannot be recovered there by construction; the median (its column) is the "
-              "measure that ignores those few points. Our plans retrace the approach exactly "
-              "where the demonstrations turn back (`pbd_core.consensus._retrace_turn_backs`), "
-              "but the lines into and out of a touch still bend where the demos' tilts "
-              "differ.", ""]
+              "turn (the three points are collinear). The demonstrations, and any plan that "
+              "keeps within them, approach and leave a touch point along slightly different "
+              "lines, so each touch is a turn of nearly 180 degrees that the metric does "
+              "count: the demos make it sharply (several hundred 1/m at one or two points, "
+              "the spikes in the bumper figures' curvature panels), our smoothed plans round "
+              "it over several points of tens of 1/m. Mean curvature therefore cannot be "
+              "recovered there by construction; the median (its column) ignores the few "
+              "spike points of the demos but not the rounded turns of a plan. Our plans "
+              "retrace the approach exactly where the demonstrations turn back "
+              "(`pbd_core.consensus._retrace_turn_backs`), but the lines into and out of a "
+              "touch still bend where the demos' tilts differ.", ""]
     return L
 
 

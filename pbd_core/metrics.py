@@ -215,6 +215,11 @@ class LocalSpread:
         plan = _as_path(plan_P, what="plan path")
         return self._excess(*self._nearest(plan))
 
+    def nearest_points(self, plan_P: Any) -> np.ndarray:
+        """Per plan point (N, dims), the nearest point of any of the demos."""
+        plan = _as_path(plan_P, what="plan path")
+        return np.asarray(self.all.data)[self.all.query(plan, k=1)[1]]
+
     def within(self, plan_P: Any, allowed: np.ndarray) -> np.ndarray:
         """Per plan point, whether its `excesses` value is at most ``allowed`` (N,); the
         spread is only measured where the nearest demo lies farther than ``floor +

@@ -59,6 +59,17 @@ task (a touch, out and back). Where only the plan or one demo turns back (a back
 the walk followed) it is smoothed away."""
 
 
+SPREAD_PULL_STIFFNESS = 8.0
+"""Scale (plan steps) of the smoothing spline that spreads `into_spread`'s moves along the
+path: a pose brought back inside the demonstrations' spread takes its neighbours along
+over about this many steps, so the path bends gently instead of kinking."""
+SPREAD_PULL_MARGIN = 0.0001
+"""How far (m) inside the demonstrations' local spread `into_spread` aims a pose."""
+SPREAD_PULL_ROUNDS = 6
+"""Rounds of `into_spread`: each moves the poses still outside, holding those that fail
+the occupancy-grid check where the round before left them."""
+
+
 def _spread(plan: Plan, n: int) -> np.ndarray:
     """Per pose, how widely the neighbours' tool points lie across the path (m)."""
     tools = plan.neighbor_tools
@@ -191,8 +202,9 @@ def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
     and `smooth_walk` (a smoothing spline held near the walk). Both keep every pose and
     segment in the occupancy grid and the ends fixed; the one with the lower mean
     curvature of the tool path (SPEC 7) is returned, then smoothed further inside the
-    demonstrations' spread (`smooth_across_scales`) given their tool paths
-    ``demo_tools`` (the plan's `Plan.followed_demos` index them)."""
+    demonstrations' spread (`smooth_across_scales`) and brought back inside it where it
+    lies outside (`into_spread`), given their tool paths ``demo_tools`` (the plan's
+    `Plan.followed_demos` index them)."""
     a = follow_consensus(plan, robot, grid)
     b = smooth_walk(plan, robot, grid)
     from pbd_core.metrics import curvature_stats
@@ -202,7 +214,8 @@ def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
 
     out = a if mean_k(a) <= mean_k(b) else b
     if demo_tools is not None:
-        out = smooth_across_scales(out, robot, grid, demo_tools)
+        out = into_spread(smooth_across_scales(out, robot, grid, demo_tools), robot, grid,
+                          demo_tools)
     return _split_unsafe_segments(out, robot, grid)
 
 
@@ -299,6 +312,83 @@ def smooth_across_scales(
             break
         Q = out
     return plan if Q is Q0 else plan.retimed(robot, Q)
+
+
+def into_spread(
+    plan: Plan,
+    robot: Robot,
+    grid: OccupancyGrid | None,
+    demo_tools: Sequence[np.ndarray],
+    *,
+    stiffness: float = SPREAD_PULL_STIFFNESS,
+    margin: float = SPREAD_PULL_MARGIN,
+    rounds: int = SPREAD_PULL_ROUNDS,
+) -> Plan:
+    """Bring the poses of a finished plan whose tool points lie outside the local spread
+    of the demos it followed (`metrics.LocalSpread`) back inside it.
+
+    Each such tool point is moved toward the nearest demonstrated point by its excess
+    (and ``margin``); the moves are spread along the path by a smoothing spline
+    (``stiffness`` steps) that holds them at the poses outside and the ends at zero, and
+    the configurations follow with the tool orientation held (`consensus.lift_to_tool_path`).
+    The start stays where it is; the end moves only when it lies outside itself. A pose
+    that then fails the occupancy-grid check (the pose, or a segment to its
+    neighbours) is held where the round before left it; a pose inside the spread before
+    must stay inside, one outside may only come closer. After ``rounds`` the best plan
+    found is kept. For a robot seen from a task frame the plan is returned as it is.
+    """
+    Q0 = np.asarray(plan.configurations, dtype=np.float64)
+    n = len(Q0)
+    followed = [np.asarray(demo_tools[j], dtype=np.float64) for j in plan.followed_demos()]
+    if n < 8 or grid is None or not followed or robot.task_frame is not None:
+        return plan
+    spread = LocalSpread(followed)
+    X0 = np.asarray(robot.tool_positions(Q0), dtype=np.float64)
+    excess0 = spread.excesses(X0)
+    if not np.any(excess0[1:] > 0.0):
+        return plan
+    lower = np.asarray(robot.lower, dtype=np.float64)
+    upper = np.asarray(robot.upper, dtype=np.float64)
+    allowed = np.maximum(excess0, 0.0)
+    pose_unsafe_before = ~grid.poses_safe(robot, Q0)
+    segment_safe_before = grid.segment_safe(robot, Q0[:-1], Q0[1:])
+    steps = tool_move_steps(robot, Q0)
+    held = np.zeros(n, dtype=bool)
+    held[0] = True  # the start is where the arm is; the end may come inside too
+    fixed = np.zeros(n, dtype=bool)
+    fixed[[0, -1]] = True
+    move = np.zeros((n, 3))  # the tool-point move of each pose from the input plan
+    best, best_excess = Q0, float(np.max(excess0))
+    Q, X, excess = Q0, X0, excess0
+    for _ in range(int(rounds)):
+        out = (excess > 0.0) & ~held
+        if not out.any():
+            break
+        target = move.copy()
+        toward = spread.nearest_points(X[out]) - X[out]
+        toward /= np.maximum(np.linalg.norm(toward, axis=1, keepdims=True), 1e-12)
+        target[out] += toward * (excess[out] + margin)[:, None]
+        pinned = out | held | fixed
+        weight = np.where(pinned, 1e12, 1.0)
+        cand_move = smoothing_spline(np.where(pinned[:, None], target, 0.0), weight, stiffness)
+        cand = lift_to_tool_path(robot, Q0, steps, X0 + cand_move, lower, upper, iters=3)
+        cand[0] = Q0[0]
+        if not out[-1]:
+            cand[-1] = Q[-1]
+        X_c = np.asarray(robot.tool_positions(cand), dtype=np.float64)
+        bad = ~(grid.poses_safe(robot, cand) | pose_unsafe_before)
+        seg = ~grid.segment_safe(robot, cand[:-1], cand[1:]) & segment_safe_before
+        bad[:-1] |= seg
+        bad[1:] |= seg
+        bad |= ~spread.within(X_c, allowed)
+        if bad.any():
+            held |= bad  # held where the round before left them
+            continue
+        Q, X, move = cand, X_c, X_c - X0
+        excess = spread.excesses(X)
+        if float(np.max(excess)) < best_excess:
+            best, best_excess = Q, float(np.max(excess))
+    return plan if best is Q0 else plan.retimed(robot, best)
 
 
 def _turn_within(X: np.ndarray, m: int) -> np.ndarray:

@@ -427,3 +427,19 @@ def test_smoothing_across_scales_removes_the_wobble_and_keeps_the_touches() -> N
             touch = np.array(s.gt["extra"]["touch_points"])
             assert np.all(_touch_misses(after.tool_positions, touch)
                           <= _touch_misses(before.tool_positions, touch) + 5e-4)
+
+
+def test_plans_are_brought_back_inside_the_demonstrations_spread() -> None:
+    """teacher9's B2 plans came out of the walk and its smoothing up to 1.3 mm outside the
+    local spread of the demos they followed (the corner of the consensus box); each is
+    brought back inside (`smoothing.into_spread`): no point farther out than the spread,
+    from the very start configuration asked for, safe and at the goal."""
+    s = learned("teacher9")
+    for demo in ("demo_003", "demo_005"):
+        plan = s.plan_from(demo)
+        followed = [s.tool[j] for j in plan.followed_demos()]
+        excess = metrics.LocalSpread(followed).excesses(plan.tool_positions)
+        assert float(np.max(excess)) <= 0.0, (demo, float(np.max(excess)))
+        np.testing.assert_array_equal(plan.configurations[0], s.model.start_of(demo))
+        assert plan.reached_goal, f"{demo}: {plan.stop_reason}"
+        assert s.unsafe(plan) == 0 and s.unsafe_segments(plan) == [], demo

@@ -7,7 +7,7 @@ is learned (joint space, default ``d_u``) and planned from its first demo as wel
 ``learn_s`` sums the graph, planner context (with its retrace marks) and grid + SDF
 builds; ``smooth_s_per_plan`` is the `smooth` that `TaskModel.plan` applies to a plan that
 reaches the goal (both smoothings, `follow_consensus` and `smooth_walk`, the smoother
-kept, then `smooth_across_scales`), so one plan costs ``s_per_plan +
+kept, then `smooth_across_scales` and `into_spread`), so one plan costs ``s_per_plan +
 smooth_s_per_plan``.
 
 ``--robot NAME`` (repeatable: wam, panda, ur5) measures those robots instead: for a

@@ -536,7 +536,8 @@ def _plan(
     while True:
         retake = False
         for step in range(first_step, max_steps + 1):
-            state = (step, p, q, nbrs, stalled, corrections, len(points), walker.state())
+            state = ((step, p, q, nbrs, stalled, corrections, len(points), walker.state())
+                     if batched else ())
             s = succ_all[nbrs]
             has = s >= 0
             blocked = (s >= 0) & ~walker.heads_allowed[np.where(s >= 0, s, 0)]

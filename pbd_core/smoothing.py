@@ -95,6 +95,38 @@ def _task_corners(plan: Plan, n: int) -> np.ndarray:
     return gaussian_filter1d(turn, 1.0) > 0.05
 
 
+class _NewGridFailures:
+    """The occupancy-grid check (sec. 6.3) of a smoothed plan against the plan ``Q0`` it
+    came from: a pose or segment already unsafe in ``Q0`` (an arm started just outside
+    the swept space) is not held against it. No grid: nothing fails."""
+
+    def __init__(self, robot: Robot, grid: OccupancyGrid | None, Q0: np.ndarray) -> None:
+        self.robot, self.grid = robot, grid
+        if grid is not None:
+            self.pose_unsafe = ~grid.poses_safe(robot, Q0)
+            self.segment_unsafe = ~grid.segment_safe(robot, Q0[:-1], Q0[1:])
+
+    def poses(self, Q: np.ndarray) -> np.ndarray:
+        """Per pose, whether it is newly unsafe."""
+        if self.grid is None:
+            return np.zeros(len(Q), dtype=bool)
+        return ~self.grid.poses_safe(self.robot, Q) & ~self.pose_unsafe
+
+    def segments(self, Q: np.ndarray) -> np.ndarray:
+        """Per pose, whether a segment to a neighbour is newly unsafe."""
+        bad = np.zeros(len(Q), dtype=bool)
+        if self.grid is None:
+            return bad
+        seg = ~self.grid.segment_safe(self.robot, Q[:-1], Q[1:]) & ~self.segment_unsafe
+        bad[:-1] |= seg
+        bad[1:] |= seg
+        return bad
+
+    def __call__(self, Q: np.ndarray) -> np.ndarray:
+        """Per pose, whether it or a segment to a neighbour is newly unsafe."""
+        return self.poses(Q) | self.segments(Q)
+
+
 class _Polyline:
     """A tool path as a dense point set: the distance of any point to the path, and the
     path pose nearest to it (so a pose that slides along the path has not moved)."""
@@ -159,21 +191,15 @@ def smooth_walk(
     # of the walk) a pose keeps within ``tolerance`` of where the walk put it: sliding
     # along the walk's chords there would cut the corner
     corner = _task_corners(plan, n)
-    pose_unsafe_before = (np.zeros(n, dtype=bool) if grid is None
-                          else ~grid.poses_safe(robot, Q0))
-    unsafe_before = (np.zeros(n - 1, dtype=bool) if grid is None
-                     else ~grid.segment_safe(robot, Q0[:-1], Q0[1:]))
+    new_failures = _NewGridFailures(robot, grid, Q0)
 
     def failing(Q: np.ndarray) -> np.ndarray:
         tool = np.asarray(robot.tool_positions(Q), dtype=np.float64)
         d, nearest = path.query(tool)
         bad = d > cap[nearest]
         bad[corner] |= np.linalg.norm(tool[corner] - tool0[corner], axis=1) > tolerance
-        if grid is not None and not bad.any():  # the grid only once the cheap checks pass
-            bad |= ~grid.poses_safe(robot, Q) & ~pose_unsafe_before
-            seg = ~grid.segment_safe(robot, Q[:-1], Q[1:]) & ~unsafe_before
-            bad[:-1] |= seg
-            bad[1:] |= seg
+        if not bad.any():  # the grid only once the cheap checks pass
+            bad |= new_failures(Q)
         return bad
 
     Q = Q0
@@ -261,13 +287,12 @@ def smooth_across_scales(
     upper = np.asarray(robot.upper, dtype=np.float64)
     spread = LocalSpread(followed)
     allowed = np.maximum(spread.excesses(robot.tool_positions(Q0)), 0.0)
-    pose_unsafe_before = ~grid.poses_safe(robot, Q0)
-    segment_safe_before = grid.segment_safe(robot, Q0[:-1], Q0[1:])
+    new_failures = _NewGridFailures(robot, grid, Q0)
     index = np.arange(n)
 
     def poses_pass(Q: np.ndarray) -> np.ndarray:
         ok = spread.within(robot.tool_positions(Q), allowed)
-        return ok & (grid.poses_safe(robot, Q) | pose_unsafe_before)
+        return ok & ~new_failures.poses(Q)
 
     def one_pass(Q_in: np.ndarray) -> np.ndarray | None:
         steps = tool_move_steps(robot, Q_in)
@@ -295,10 +320,7 @@ def smooth_across_scales(
             hi = np.minimum(lo + 1, len(paths) - 1)
             f = (w - lo)[:, None]
             Q = lift((1.0 - f) * paths[lo, index] + f * paths[hi, index])
-            bad = ~poses_pass(Q)
-            seg = ~grid.segment_safe(robot, Q[:-1], Q[1:]) & segment_safe_before
-            bad[:-1] |= seg
-            bad[1:] |= seg
+            bad = ~poses_pass(Q) | new_failures.segments(Q)
             if not bad.any():
                 return Q
             width = np.where(bad, np.maximum(np.ceil(w) - 2.0, 0.0),
@@ -350,8 +372,7 @@ def into_spread(
     lower = np.asarray(robot.lower, dtype=np.float64)
     upper = np.asarray(robot.upper, dtype=np.float64)
     allowed = np.maximum(excess0, 0.0)
-    pose_unsafe_before = ~grid.poses_safe(robot, Q0)
-    segment_safe_before = grid.segment_safe(robot, Q0[:-1], Q0[1:])
+    new_failures = _NewGridFailures(robot, grid, Q0)
     steps = tool_move_steps(robot, Q0)
     held = np.zeros(n, dtype=bool)
     held[0] = True  # the start is where the arm is; the end may come inside too
@@ -376,11 +397,7 @@ def into_spread(
         if not out[-1]:
             cand[-1] = Q[-1]
         X_c = np.asarray(robot.tool_positions(cand), dtype=np.float64)
-        bad = ~(grid.poses_safe(robot, cand) | pose_unsafe_before)
-        seg = ~grid.segment_safe(robot, cand[:-1], cand[1:]) & segment_safe_before
-        bad[:-1] |= seg
-        bad[1:] |= seg
-        bad |= ~spread.within(X_c, allowed)
+        bad = new_failures(cand) | ~spread.within(X_c, allowed)
         if bad.any():
             held |= bad  # held where the round before left them
             continue

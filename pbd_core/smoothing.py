@@ -4,6 +4,7 @@ the demonstrated occupancy grid or a segment across it."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 
@@ -12,6 +13,7 @@ from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
 from pbd_core.consensus import (
+    TURN_BACK_DEG,
     follow_consensus,
     lift_to_tool_path,
     smoothing_spline,
@@ -57,6 +59,18 @@ width of `smooth_across_scales` (between the chords to the points two widths bef
 after): a wider Gaussian would pull the path in at a reversal or a sharp corner of the
 task (a touch, out and back). Where only the plan or one demo turns back (a backtrack
 the walk followed) it is smoothed away."""
+CORNER_CHORD = 0.01
+"""Arc length (m) either side of a demonstrated point over which `smooth_across_scales`
+measures the demo's turn there, to find the corners of the task."""
+CORNER_TURN = 30.0
+"""Smallest turn (deg, over `CORNER_CHORD` either side) of a corner of the task: most
+demos near a plan point turn there by at least this, by less than 150 degrees (a turn
+back on itself is a touch, not a corner) and by less than `CORNER_CONCENTRATION` times as
+much over twice the chord."""
+CORNER_CONCENTRATION = 1.5
+"""How much more a demo may turn over twice `CORNER_CHORD` than over the chord at a
+corner of the task: a corner turns at a point between straight runs (the same turn over
+both chords), a bend keeps turning (a circle: twice the turn over twice the chord)."""
 
 
 SPREAD_PULL_STIFFNESS = 8.0
@@ -259,24 +273,27 @@ def smooth_across_scales(
     """Smooth the tool path of a finished plan as widely as the demonstrations allow,
     pose by pose (the "other cost functions" of thesis sec. 6.3, after the walk).
 
-    The tool path is smoothed by a Gaussian along it at each width of ``scales`` (its
-    ends held: the path is mirrored through them) and the configurations follow it with
-    the tool orientation held (`consensus.lift_to_tool_path`). Each pose takes the
+    The tool path is cut at the task's corners (most demos near it turn there between
+    straight runs, `CORNER_TURN`) and turn-backs (the plan and most demos turn back, a
+    touch), and each piece is smoothed by a Gaussian along it at each width of
+    ``scales`` with its ends held (mirrored through them), so straight runs straighten
+    up to a corner and the corner stays as sharp as the demonstrations make it; after a
+    turn-back the path goes back out along its smoothed way in, as the task does
+    (`_smooth_pieces`). The configurations follow the tool path with the tool
+    orientation held (`consensus.lift_to_tool_path`). Each pose takes the
     widest width at which it and every narrower one stay in the occupancy grid, no
     farther outside the local spread of the demos the plan followed
-    (`metrics.LocalSpread`) than the input pose, and across no turn of the task
-    (`SCALE_TURN`: the plan and most demos near it turn back); the width then changes
+    (`metrics.LocalSpread`) than the input pose, and across no turn of the task within
+    its piece (`SCALE_TURN`: the plan and most demos near it turn back); the width then changes
     along the path by at most one of ``scales`` per ``slope`` steps, and between two
     widths the tool points are blended.
     Where the blended plan fails a check (a pose, a segment, the spread) the widths
     around the failure narrow and it is tried again, up to ``rounds`` times, after which
     the pass keeps its input. Each of ``passes`` starts from the result of the one
-    before, held to the same spread as the input plan. The ends stay fixed; a sharp
-    turn of the task (a maze corner) is rounded as far as these checks allow, as the
-    demonstrations round it; and a pose or segment already unsafe in the input is not
-    held against the result. For a robot seen from a
-    task frame the demos' tool paths lie in another frame: the plan is returned as it
-    is. Timing is recomputed from the demonstrated speeds.
+    before, held to the same spread as the input plan. The ends stay fixed, and a pose
+    or segment already unsafe in the input is not held against the result. For a robot
+    seen from a task frame the demos' tool paths lie in another frame: the plan is
+    returned as it is. Timing is recomputed from the demonstrated speeds.
     """
     Q0 = np.asarray(plan.configurations, dtype=np.float64)
     n = len(Q0)
@@ -303,14 +320,18 @@ def smooth_across_scales(
             return Q
 
         X_in = np.asarray(robot.tool_positions(Q_in), dtype=np.float64)
-        paths = np.stack([X_in] + [_smooth_fixed_ends(X_in, w) for w in scales])
         nearest = [tree.query(X_in) for tree in spread.trees]
+        backs = _task_turn_backs(X_in, nearest, spread)
+        ends = np.union1d(np.union1d(backs, _apexes(X_in, _demos_corner(nearest, spread))),
+                          [0, n - 1])
+        paths = np.stack([X_in] + [_smooth_pieces(X_in, ends, w, backs, spread.reach)
+                                 for w in scales])
         width = np.zeros(n)  # index into ``paths``
         for k in range(1, len(paths)):
             m = math.ceil(2 * scales[k - 1])
             # a turn of the task: the plan and most of the demos near it turn there
             ok = poses_pass(lift(paths[k])) & (
-                _turn_within(X_in, m) | _demos_turn_within(nearest, spread, m))
+                _turn_within_pieces(X_in, ends, m) | _demos_turn_within(nearest, spread, m))
             width[ok & (width == k - 1)] = k
         for _ in range(int(rounds)):
             # the widest widths that change by at most one rung per ``slope`` steps
@@ -444,6 +465,108 @@ def _demos_turn_within(nearest: Sequence[tuple[np.ndarray, np.ndarray]],
         turning += local & turns[t]
         near += local
     return 2.0 * turning < np.maximum(near, 1.0)
+
+
+def _chord_turns(D: np.ndarray, chord: float) -> np.ndarray:
+    """Per point of the path ``D`` (n, 3), the angle (deg) between the chords from the
+    point ``chord`` of arc length before it and to the point ``chord`` after it."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(D, axis=0), axis=1))])
+    n = len(D)
+    lo = np.clip(np.searchsorted(arc, arc - chord, side="right") - 1, 0, n - 1)
+    hi = np.clip(np.searchsorted(arc, arc + chord, side="left"), 0, n - 1)
+    a, b = D - D[lo], D[hi] - D
+    cos = np.einsum("ij,ij->i", a, b) / np.maximum(
+        np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-18)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def _demos_corner(nearest: Sequence[tuple[np.ndarray, np.ndarray]],
+                  spread: LocalSpread) -> np.ndarray:
+    """Per plan point, whether most of the demos within the spread's reach of it (at
+    least two) turn a corner at their point nearest it (`CORNER_TURN`)."""
+    corners = np.zeros(len(nearest[0][0]))
+    near = np.zeros_like(corners)
+    for D, (dist, t) in zip(spread.demos, nearest, strict=True):
+        one = _chord_turns(D, CORNER_CHORD)
+        two = _chord_turns(D, 2.0 * CORNER_CHORD)
+        corner = (one >= CORNER_TURN) & (one < 150.0) & (two < CORNER_CONCENTRATION * one)
+        local = dist <= spread.reach
+        corners += local & corner[t]
+        near += local
+    return (2.0 * corners > near) & (near >= 2)
+
+
+def _turn_cos(X: np.ndarray, m: int) -> np.ndarray:
+    """Per point of the path ``X`` (n, 3), the cosine of its turn between the chords from
+    the point ``m`` before and to the point ``m`` after (1 where a chord is empty)."""
+    n = len(X)
+    i = np.arange(n)
+    a, b = X - X[np.maximum(i - m, 0)], X[np.minimum(i + m, n - 1)] - X
+    norms = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    return np.where(norms > 0.0, np.einsum("ij,ij->i", a, b) / np.maximum(norms, 1e-300), 1.0)
+
+
+def _apexes(X: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per run of ``mask`` (n,), the point of the path ``X`` where it turns most between
+    the chords two points either side (its ends excepted)."""
+    cos = _turn_cos(X, 2)
+    idx = np.flatnonzero(mask[1:-1]) + 1
+    if idx.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    return np.asarray([int(r[np.argmin(cos[r])]) for r in runs], dtype=np.int64)
+
+
+def _task_turn_backs(X: np.ndarray, nearest: Sequence[tuple[np.ndarray, np.ndarray]],
+                     spread: LocalSpread) -> np.ndarray:
+    """The apexes of the plan's turns by more than `consensus.TURN_BACK_DEG` (between the
+    chords two points either side) where most of the demos near it turn by more than
+    `SCALE_TURN` too: a touch, out and back, that the task makes, not one demo's
+    backtrack."""
+    task = ~_demos_turn_within(nearest, spread, 2)
+    return _apexes(X, task & (_turn_cos(X, 2) < math.cos(math.radians(TURN_BACK_DEG))))
+
+
+def _smooth_pieces(X: np.ndarray, ends: np.ndarray, width: float, backs: np.ndarray,
+                   reach: float) -> np.ndarray:
+    """``X`` (n, 3) smoothed by `_smooth_fixed_ends` piece by piece between the
+    consecutive points ``ends`` (its corners and turn-backs, first and last point
+    included), so no Gaussian reaches across a corner. After a turn-back of ``backs``
+    whose way out runs within 2 `RETRACE_MATCH` of its way in (reversed, at the same
+    share of the arc), the path goes back exactly along the smoothed way in, and the
+    piece after starts where that way began."""
+    out, src = X.copy(), X.copy()
+    for k in range(len(ends) - 1):
+        s, e = int(ends[k]), int(ends[k + 1])
+        if e - s < 2:
+            out[s : e + 1] = src[s : e + 1]
+            continue
+        if s in backs and 0 < k < len(ends) - 2:
+            c = int(ends[k - 1])
+            back = _along(out[c : s + 1][::-1], e - s + 1)
+            if np.max(np.linalg.norm(_along(X[c : s + 1][::-1], e - s + 1) - X[s : e + 1],
+                                     axis=1)) <= reach:
+                out[s : e + 1] = back
+                src[e] = back[-1]
+                continue
+        out[s : e + 1] = _smooth_fixed_ends(src[s : e + 1], width)
+    return out
+
+
+def _along(P: np.ndarray, m: int) -> np.ndarray:
+    """``m`` points evenly spaced in arc length along the path ``P`` (its ends included)."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    t = np.linspace(0.0, arc[-1], m)
+    return np.stack([np.interp(t, arc, P[:, d]) for d in range(P.shape[1])], axis=1)
+
+
+def _turn_within_pieces(X: np.ndarray, ends: np.ndarray, m: int) -> np.ndarray:
+    """`_turn_within` of each piece of ``X`` between consecutive ``ends``: a corner or
+    turn-back at a piece's end is not counted against the points beside it."""
+    out = np.ones(len(X), dtype=bool)
+    for s, e in itertools.pairwise(ends):
+        out[s : e + 1] &= _turn_within(X[s : e + 1], m)
+    return out
 
 
 def _smooth_fixed_ends(X: np.ndarray, width: float) -> np.ndarray:

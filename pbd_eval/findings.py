@@ -28,10 +28,10 @@ CURVATURE_CAUSES = {
             "or round a corner",
     "bumper": "at each touch point the tool approaches and retreats along its axis; the "
               "noise-free path turns back exactly on itself, which Menger curvature scores "
-              "0, while a turn with a millimetre of sideways offset, in our plans as in the "
-              "demos, scores 300-400 1/m at the turn; away from the touch points our plans' "
-              "curvature is close to the noise-free paths', so most of this headroom is not "
-              "reachable by a plan that does not retrace its approach exactly",
+              "0; our plans come back out of most touches the way they went in and score "
+              "close to 0 there too, but where the way out cannot follow the way in inside "
+              "the grid and the demos' spread, a turn with a millimetre of sideways offset "
+              "scores 300-400 1/m at the turn, as in the demos",
 }
 
 
@@ -260,10 +260,16 @@ def curvature_gap(th: Mapping[str, Any], scen: Mapping[str, Any]) -> list[str]:
     fc, oc = th.get("noise_free_mean_curvature_pct"), th.get("ours_mean_curvature_pct")
     if fc is None or oc is None:
         return []
-    L = [f"The curvature shortfall is mostly ours, not the task's: the noise-free paths are "
-         f"{fc:.1f} % less curved than the demonstrations on average and our plans "
-         f"{oc:.1f} %, so a plan reproducing the intended task would gain {fc - oc:.1f} "
-         "points more (length: the noise-free paths are only "
+    if fc > oc:
+        head = (f"The curvature shortfall is mostly ours, not the task's: the noise-free paths "
+                f"are {fc:.1f} % less curved than the demonstrations on average and our plans "
+                f"{oc:.1f} %, so a plan reproducing the intended task would gain "
+                f"{fc - oc:.1f} points more")
+    else:
+        head = (f"The curvature shortfall is the task's, not ours: the noise-free paths are "
+                f"{fc:.1f} % less curved than the demonstrations on average and our plans "
+                f"{oc:.1f} %, already more")
+    L = [f"{head} (length: the noise-free paths are only "
          f"{th.get('noise_free_mean_length_pct') or 0.0:.1f} % shorter, so little length "
          "can be gained at all). Per scenario (ours / noise-free, points short), with the "
          "reason where it is known:", ""]

@@ -162,19 +162,18 @@ def _recovery_section(res: Mapping[str, Any]) -> list[str]:
                           for n in scen))
         L.append("")
     if "bumper" in res["scenarios"]:
-        L += ["*bumper*: at each touch point the noise-free path goes down along the tool axis "
-              "and comes back up exactly along itself, which Menger curvature scores 0 at the "
-              "turn (the three points are collinear). The demonstrations, and any plan that "
-              "keeps within them, approach and leave a touch point along slightly different "
-              "lines, so each touch is a turn of nearly 180 degrees that the metric does "
-              "count: the demos make it sharply (several hundred 1/m at one or two points, "
-              "the spikes in the bumper figures' curvature panels), our smoothed plans round "
-              "it over several points of tens of 1/m. Mean curvature therefore cannot be "
-              "recovered there by construction; the median (its column) ignores the few "
-              "spike points of the demos but not the rounded turns of a plan. Our plans "
-              "retrace the approach exactly where the demonstrations turn back "
-              "(`pbd_core.consensus._retrace_turn_backs`), but the lines into and out of a "
-              "touch still bend where the demos' tilts differ.", ""]
+        L += ["*bumper*: at each touch point the noise-free path goes down along the tool axis and "
+              "comes back up exactly along itself, which Menger curvature scores 0 at the turn (the"
+              " three points are collinear). The demonstrations approach and leave a touch point "
+              "along slightly different lines, so each touch is a turn of nearly 180 degrees that "
+              "the metric does count: the demos make it sharply (several hundred 1/m at one or two "
+              "points, the spikes in the bumper figures' curvature panels). Our plans keep the "
+              "corners into and out of each touch as sharp as the demos make them and come back out"
+              " of most touches exactly the way they went in "
+              "(`pbd_core.smoothing.smooth_across_scales`), so those touches score close to 0 as in"
+              " the noise-free path; where the way out cannot follow the way in inside the "
+              "occupancy grid and the demos' spread, the touch keeps a spike as in the demos. The "
+              "median (its column) ignores the few spike points.", ""]
     return L
 
 

@@ -429,6 +429,48 @@ def test_smoothing_across_scales_removes_the_wobble_and_keeps_the_touches() -> N
                           <= _touch_misses(before.tool_positions, touch) + 5e-4)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("teacher", ["expert", "novice"])
+def test_bumper_plans_go_back_out_of_each_touch_the_way_they_came_in(teacher: str) -> None:
+    """At each touch point the bumper's task goes down along the tool axis and back up
+    the same way, with a sharp corner either side. The plans keep those corners and come
+    back out of most touches along their way in (within 0.5 mm), where they used to
+    round each touch into a turn of tens of 1/m: at least 70 % of the way from the
+    demos' mean curvature to the noise-free paths' on both teachers' sets (and of the
+    median on the novice's, whose demos wobble between the touches), 0 unsafe poses or
+    segments, every goal reached."""
+    from pbd_core.scenarios import nominal_paths
+
+    s = learned("bumper") if teacher == "expert" else novice("bumper")
+    noms = nominal_paths("bumper", seed=s.gt["seed"], teacher=teacher)
+    touch = np.array(s.gt["extra"]["touch_points"])
+
+    def recovery(stat: str, paths: list[np.ndarray]) -> float:
+        demo = np.mean([metrics.curvature_stats(p)[stat] for p in s.tool])
+        free = np.mean([metrics.curvature_stats(p)[stat] for p in noms])
+        return float((demo - np.mean([metrics.curvature_stats(p)[stat] for p in paths]))
+                     / (demo - free))
+
+    plans = []
+    for demo in s.model.demo_names:
+        plan = s.plan_from(demo)
+        assert plan.reached_goal, f"{demo}: {plan.stop_reason}"
+        assert s.unsafe(plan) == 0 and s.unsafe_segments(plan) == [], demo
+        X = plan.tool_positions
+        retraced = 0
+        for t in touch:
+            a = int(np.argmin(np.linalg.norm(X - t, axis=1)))
+            way_in = metrics.resample_path(X[max(a - 8, 0) : a + 1], 1e-4)
+            way_out = X[a : a + 6]
+            off = np.min(np.linalg.norm(way_out[:, None] - way_in[None], axis=2), axis=1)
+            retraced += int(off.max() <= 5e-4)
+        assert retraced >= 2, (demo, retraced)
+        plans.append(X)
+    assert recovery("mean", plans) >= 0.7
+    if teacher == "novice":
+        assert recovery("median", plans) >= 0.7
+
+
 def test_plans_are_brought_back_inside_the_demonstrations_spread() -> None:
     """teacher9's B2 plans came out of the walk and its smoothing up to 1.3 mm outside the
     local spread of the demos they followed (the corner of the consensus box); each is

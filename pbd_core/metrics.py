@@ -228,8 +228,25 @@ class LocalSpread:
         limit = np.broadcast_to(np.asarray(allowed, dtype=np.float64), (len(plan),))
         ok = self.all.query(plan, k=1)[0] <= self.floor + limit
         far = np.flatnonzero(~ok)
-        if far.size:
-            ok[far] = self._excess(*self._nearest(plan[far])) <= limit[far]
+        if far.size == 0:
+            return ok
+        Y, dist = self._nearest(plan[far])
+        # half the spread lies between half and all of the farthest of the local nearest
+        # points from the closest one's: only the points between the two bounds need the
+        # spread itself
+        local = dist <= self.reach
+        closest = np.argmin(dist, axis=1)
+        ref = Y[np.arange(len(far)), closest]
+        radius = np.max(np.where(local, np.linalg.norm(Y - ref[:, None], axis=2), 0.0), axis=1)
+        d = dist[np.arange(len(far)), closest]
+        lim = limit[far]
+        inside = d - np.maximum(0.5 * radius, self.floor) <= lim
+        outside = d - np.maximum(radius, self.floor) > lim
+        res = inside
+        unsure = np.flatnonzero(~inside & ~outside)
+        if unsure.size:
+            res[unsure] = self._excess(Y[unsure], dist[unsure]) <= lim[unsure]
+        ok[far] = res
         return ok
 
 

@@ -120,11 +120,13 @@ class _NewGridFailures:
             self.pose_unsafe = ~grid.poses_safe(robot, Q0)
             self.segment_unsafe = ~grid.segment_safe(robot, Q0[:-1], Q0[1:])
 
-    def poses(self, Q: np.ndarray) -> np.ndarray:
-        """Per pose, whether it is newly unsafe."""
+    def poses(self, Q: np.ndarray, at: np.ndarray | None = None) -> np.ndarray:
+        """Per pose, whether it is newly unsafe; ``Q`` may hold only the poses ``at``
+        (indices into ``Q0``)."""
         if self.grid is None:
             return np.zeros(len(Q), dtype=bool)
-        return ~self.grid.poses_safe(self.robot, Q) & ~self.pose_unsafe
+        before = self.pose_unsafe if at is None else self.pose_unsafe[at]
+        return ~self.grid.poses_safe(self.robot, Q) & ~before
 
     def segments(self, Q: np.ndarray) -> np.ndarray:
         """Per pose, whether a segment to a neighbour is newly unsafe."""
@@ -307,32 +309,44 @@ def smooth_across_scales(
     new_failures = _NewGridFailures(robot, grid, Q0)
     index = np.arange(n)
 
-    def poses_pass(Q: np.ndarray) -> np.ndarray:
-        ok = spread.within(robot.tool_positions(Q), allowed)
-        return ok & ~new_failures.poses(Q)
+    demo_turns: dict[int, list[np.ndarray]] = {}  # `_demo_turns` per chord, once
+    demo_corners = [_demo_corners(D) for D in spread.demos]
+
+    def poses_pass(Q: np.ndarray, at: np.ndarray = index) -> np.ndarray:
+        ok = spread.within(robot.tool_positions(Q), allowed[at])
+        return ok & ~new_failures.poses(Q, at)
 
     def one_pass(Q_in: np.ndarray) -> np.ndarray | None:
         steps = tool_move_steps(robot, Q_in)
 
-        def lift(X: np.ndarray) -> np.ndarray:
-            Q = lift_to_tool_path(robot, Q_in, steps, X, lower, upper, iters=3)
-            Q[[0, -1]] = Q_in[[0, -1]]
+        def lift(X: np.ndarray, at: np.ndarray = index) -> np.ndarray:
+            """The poses ``at`` lifted to their tool points ``X`` (ends held)."""
+            Q = lift_to_tool_path(robot, Q_in[at], steps[at], X, lower, upper, iters=3)
+            held = (at == 0) | (at == n - 1)
+            Q[held] = Q_in[at[held]]
             return Q
 
         X_in = np.asarray(robot.tool_positions(Q_in), dtype=np.float64)
         nearest = [tree.query(X_in) for tree in spread.trees]
         backs = _task_turn_backs(X_in, nearest, spread)
-        ends = np.union1d(np.union1d(backs, _apexes(X_in, _demos_corner(nearest, spread))),
-                          [0, n - 1])
+        corner = _apexes(X_in, _demos_corner(nearest, spread, demo_corners))
+        ends = np.union1d(np.union1d(backs, corner), [0, n - 1])
         paths = np.stack([X_in] + [_smooth_pieces(X_in, ends, w, backs, spread.reach)
                                  for w in scales])
         width = np.zeros(n)  # index into ``paths``
         for k in range(1, len(paths)):
             m = math.ceil(2 * scales[k - 1])
+            # only the poses that passed every narrower width can take this one
+            at = np.flatnonzero(width == k - 1)
+            if at.size == 0:
+                break
             # a turn of the task: the plan and most of the demos near it turn there
-            ok = poses_pass(lift(paths[k])) & (
-                _turn_within_pieces(X_in, ends, m) | _demos_turn_within(nearest, spread, m))
-            width[ok & (width == k - 1)] = k
+            if m not in demo_turns:
+                demo_turns[m] = _demo_turns(spread, m)
+            ok = poses_pass(lift(paths[k, at], at), at) & (
+                _turn_within_pieces(X_in, ends, m)[at]
+                | _demos_turn_within(nearest, spread, m, turns=demo_turns[m])[at])
+            width[at[ok]] = k
         for _ in range(int(rounds)):
             # the widest widths that change by at most one rung per ``slope`` steps
             w = np.min(width[None, :] + np.abs(index[:, None] - index[None, :]) / slope, axis=1)
@@ -441,28 +455,40 @@ def _turn_within(X: np.ndarray, m: int) -> np.ndarray:
         np.linalg.norm(b, axis=1))
 
 
-def _demos_turn_within(nearest: Sequence[tuple[np.ndarray, np.ndarray]],
-                       spread: LocalSpread, m: int) -> np.ndarray:
-    """Per plan point, whether the demonstrations near it (within the spread's reach) do
-    not turn there: fewer than half of them turn by more than `SCALE_TURN` (between the
-    chords to their own points ``m`` before and after) within ``m`` of their point
-    nearest the plan's (``nearest``: per demo, the distance and index of that point). A
-    turn of the task (a touch, out and back) is one all the demos make; one demo's
-    backtrack is not."""
+def _demo_turns(spread: LocalSpread, m: int, deg: float = SCALE_TURN) -> list[np.ndarray]:
+    """Per demo of ``spread``, per point, whether the demo turns by more than ``deg``
+    (between the chords to its own points ``m`` before and after) within ``m`` points."""
     from scipy.ndimage import maximum_filter1d
 
-    cos_turn = math.cos(math.radians(SCALE_TURN))
-    turning = np.zeros(len(nearest[0][0]))
-    near = np.zeros_like(turning)
-    for D, (dist, t) in zip(spread.demos, nearest, strict=True):
+    cos_turn = math.cos(math.radians(deg))
+    out = []
+    for D in spread.demos:
         i = np.arange(len(D))
         a = D - D[np.maximum(i - m, 0)]
         b = D[np.minimum(i + m, len(D) - 1)] - D
         dot = np.einsum("ij,ij->i", a, b)
         turns = dot < cos_turn * np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
-        turns = maximum_filter1d(turns, 2 * m + 1)
+        out.append(maximum_filter1d(turns, 2 * m + 1))
+    return out
+
+
+def _demos_turn_within(nearest: Sequence[tuple[np.ndarray, np.ndarray]],
+                       spread: LocalSpread, m: int,
+                       turns: Sequence[np.ndarray] | None = None) -> np.ndarray:
+    """Per plan point, whether the demonstrations near it (within the spread's reach) do
+    not turn there: fewer than half of them turn by more than `SCALE_TURN` (between the
+    chords to their own points ``m`` before and after) within ``m`` of their point
+    nearest the plan's (``nearest``: per demo, the distance and index of that point;
+    ``turns``: `_demo_turns` of ``spread`` and ``m``, when already known). A turn of
+    the task (a touch, out and back) is one all the demos make; one demo's backtrack is
+    not."""
+    if turns is None:
+        turns = _demo_turns(spread, m)
+    turning = np.zeros(len(nearest[0][0]))
+    near = np.zeros_like(turning)
+    for demo_turns, (dist, t) in zip(turns, nearest, strict=True):
         local = dist <= spread.reach
-        turning += local & turns[t]
+        turning += local & demo_turns[t]
         near += local
     return 2.0 * turning < np.maximum(near, 1.0)
 
@@ -480,20 +506,26 @@ def _chord_turns(D: np.ndarray, chord: float) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def _demos_corner(nearest: Sequence[tuple[np.ndarray, np.ndarray]],
-                  spread: LocalSpread) -> np.ndarray:
+def _demo_corners(D: np.ndarray) -> np.ndarray:
+    """Per point of the demo's tool path ``D``, whether it turns a corner there
+    (`CORNER_TURN`, `CORNER_CONCENTRATION`)."""
+    one = _chord_turns(D, CORNER_CHORD)
+    two = _chord_turns(D, 2.0 * CORNER_CHORD)
+    return (one >= CORNER_TURN) & (one < 150.0) & (two < CORNER_CONCENTRATION * one)
+
+
+def _demos_corner(nearest: Sequence[tuple[np.ndarray, np.ndarray]], spread: LocalSpread,
+                  corners: Sequence[np.ndarray]) -> np.ndarray:
     """Per plan point, whether most of the demos within the spread's reach of it (at
-    least two) turn a corner at their point nearest it (`CORNER_TURN`)."""
-    corners = np.zeros(len(nearest[0][0]))
-    near = np.zeros_like(corners)
-    for D, (dist, t) in zip(spread.demos, nearest, strict=True):
-        one = _chord_turns(D, CORNER_CHORD)
-        two = _chord_turns(D, 2.0 * CORNER_CHORD)
-        corner = (one >= CORNER_TURN) & (one < 150.0) & (two < CORNER_CONCENTRATION * one)
+    least two) turn a corner at their point nearest it (``corners``: `_demo_corners` of
+    each demo of ``spread``)."""
+    count = np.zeros(len(nearest[0][0]))
+    near = np.zeros_like(count)
+    for corner, (dist, t) in zip(corners, nearest, strict=True):
         local = dist <= spread.reach
-        corners += local & corner[t]
+        count += local & corner[t]
         near += local
-    return (2.0 * corners > near) & (near >= 2)
+    return (2.0 * count > near) & (near >= 2)
 
 
 def _turn_cos(X: np.ndarray, m: int) -> np.ndarray:

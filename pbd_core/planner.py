@@ -740,7 +740,11 @@ def _make_safe(
     """
     last_safe, safe = grid.check_line(robot, q_prev, q_new)
     if safe:
-        return q_new, 0, True
+        # the line's poses pass; the segment check (`OccupancyGrid.segment_safe`, the one
+        # the plan is held to) also tests the exact midpoint of the segment
+        if bool(grid.segment_safe(robot, q_prev[None], q_new[None])[0]):
+            return q_new, 0, True
+        last_safe = q_prev
     if not from_safe and bool(grid.poses_safe(robot, q_new[None])[0]):
         return q_new, 0, False
     q_c: np.ndarray | None = None
@@ -757,7 +761,8 @@ def _make_safe(
     if from_safe:
         last_safe = np.asarray(last_safe, dtype=np.float64)
         moved = float(np.linalg.norm(last_safe - q_prev))
-        if moved > 0.1 * step:
+        if moved > 0.1 * step and bool(
+                grid.segment_safe(robot, q_prev[None], last_safe[None])[0]):
             return last_safe, 1, True
     elif q_c is not None and bool(grid.poses_safe(robot, q_c[None])[0]):
         return q_c, 1, False

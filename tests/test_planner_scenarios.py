@@ -391,6 +391,33 @@ def test_checking_the_walk_in_batches_gives_the_walk_checked_step_by_step(
     assert poses.all() and segments.all()
 
 
+def test_a_step_whose_segment_fails_the_grid_check_is_not_taken() -> None:
+    """The walk's line check (`OccupancyGrid.check_line`) and the segment check the plan
+    is held to (`OccupancyGrid.segment_safe`, which also tests the exact midpoint)
+    sample a segment a little differently. On the novice maze set this step of 0.017
+    rad passes the first and fails the second; a plan that took it had an unsafe
+    segment (on a novice maze set of another seed, in two plans of six). The walk takes
+    only a pose whose segment passes the segment check."""
+    from pbd_core.planner import _make_safe
+
+    s = novice("maze")
+    robot, grid = s.model.robot, s.model.grid
+    qa = np.array([1.7157410530322809e-01, 1.1913273553463923e+00, 2.5486910897100347e-02,
+                   1.7605873929196205e+00, -3.8496399879136634e-03, 1.9680182579219815e-01,
+                   -1.0599681064826208e-03])
+    qb = np.array([1.7750339137090787e-01, 1.1871628166799517e+00, 1.9368466846949685e-02,
+                   1.7603514017651942e+00, 5.7241550959583531e-03, 1.8644144266990320e-01,
+                   -1.1784765654298949e-03])
+    assert grid.poses_safe(robot, np.stack([qa, qb])).all()
+    assert grid.check_line(robot, qa, qb)[1]
+    assert not grid.segment_safe(robot, qa[None], qb[None])[0]
+    q, _, verified = _make_safe(robot, grid, grid.nearest_safe_voxel_field(), qa, qb,
+                                np.asarray(robot.lower), np.asarray(robot.upper))
+    assert q is not None and verified
+    assert not np.array_equal(q, qb)
+    assert grid.segment_safe(robot, qa[None], q[None])[0]
+
+
 def _touch_misses(X: np.ndarray, touch_points: np.ndarray) -> np.ndarray:
     """Per touch point, how close (m) the tool path ``X`` comes to it."""
     return np.min(np.linalg.norm(X[:, None] - touch_points[None], axis=2), axis=0)

@@ -487,8 +487,8 @@ def _retrace_turn_backs(robot: Robot, grid: OccupancyGrid, Q: np.ndarray, walk_t
     """Where the demonstrations turn back on themselves (`_turn_backs` of the walk: a
     touch point) the plan goes back out exactly the way it came in, as the task does:
     the poses after the turn repeat those before it, in reverse, as far as the two ways
-    run within `RETRACE_MATCH` of each other and the segment that rejoins the plan passes
-    the grid check (the repeated segments passed it on the way in)."""
+    run within `RETRACE_MATCH` of each other and every segment of the way out passes the
+    grid check."""
     turn = _turn_backs(walk_tool)
     if not turn.any():
         return Q
@@ -517,9 +517,12 @@ def _retrace_turn_backs(robot: Robot, grid: OccupancyGrid, Q: np.ndarray, walk_t
         while src:
             trial = out.copy()
             trial[a + 1 : a + 1 + len(src)] = out[src]
-            e = a + len(src)
-            if (grid is None or bool(unsafe_before[min(e, len(unsafe_before) - 1)])
-                    or bool(grid.segment_safe(robot, trial[e : e + 1], trial[e + 1 : e + 2])[0])):
+            e = min(a + len(src), n - 2)
+            # every segment from the apex to the one rejoining the plan: a way-out
+            # segment may join two way-in poses that were not consecutive
+            if grid is None or bool(np.all(
+                    grid.segment_safe(robot, trial[a : e + 1], trial[a + 1 : e + 2])
+                    | unsafe_before[a : e + 1])):
                 out = trial
                 break
             src.pop()
@@ -563,10 +566,12 @@ def _without_retraces(plan: Plan, robot: Robot, grid: OccupancyGrid) -> Plan:
     return plan if keep.all() else plan.subset(np.flatnonzero(keep))
 
 
-def _without_stalls(plan: Plan, robot: Robot) -> Plan:
+def _without_stalls(plan: Plan, robot: Robot, grid: OccupancyGrid | None) -> Plan:
     """The walk without the poses where it stood still (steps of `STALL_STEPS`, sec. 6.2
     marching): a pose is kept when its tool point has moved a quarter of the median step
-    since the last kept one (the ends are kept)."""
+    since the last kept one (the ends are kept), and where the joint-space segment that
+    would replace a still stretch fails the grid check (the arm moved while its tool
+    point stood) the stretch is kept."""
     tool = np.asarray(robot.tool_positions(plan.configurations), dtype=np.float64)
     step = float(np.median(np.linalg.norm(np.diff(tool, axis=0), axis=1)))
     keep = np.zeros(len(tool), dtype=bool)
@@ -578,7 +583,15 @@ def _without_stalls(plan: Plan, robot: Robot) -> Plan:
             last = tool[k]
     if keep.all():
         return plan
-    return plan.subset(np.flatnonzero(keep))
+    kept = np.flatnonzero(keep)
+    if grid is not None:
+        Q = np.asarray(plan.configurations, dtype=np.float64)
+        joins = np.flatnonzero(np.diff(kept) > 1)
+        bad = joins[~grid.segment_safe(robot, Q[kept[joins]], Q[kept[joins + 1]])]
+        for i in bad.tolist():
+            keep[kept[i] : kept[i + 1]] = True
+        kept = np.flatnonzero(keep)
+    return plan if keep.all() else plan.subset(kept)
 
 
 def follow_consensus(
@@ -613,7 +626,7 @@ def follow_consensus(
     if (len(plan) < 5 or stiffness <= 0 or plan.consensus is None
             or len(plan.consensus) != len(plan)):
         return plan
-    plan = _without_retraces(_without_stalls(plan, robot), robot, grid)
+    plan = _without_retraces(_without_stalls(plan, robot, grid), robot, grid)
     Q0 = np.asarray(plan.configurations, dtype=np.float64)
     n = len(Q0)
     lower = np.asarray(robot.lower, dtype=np.float64)

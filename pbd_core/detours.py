@@ -149,10 +149,12 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
     for a, b in true_runs(far):
         if b - a < DETOUR_MIN_POSES or a == 0 or b >= n:  # it has to leave and come back
             continue
+        # back to where the walk is on the consensus again, across poses where too few
+        # demos lie near for one (the top of a detour: the others are centimetres away)
         lo, hi = a - 1, b
-        while lo > 0 and not near[lo] and known[lo]:
+        while lo > 0 and not near[lo]:
             lo -= 1
-        while hi < n - 1 and not near[hi] and known[hi]:
+        while hi < n - 1 and not near[hi]:
             hi += 1
         if not (near[lo] and near[hi]) or hi - lo > DETOUR_MAX_SHARE * n:
             continue

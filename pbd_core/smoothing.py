@@ -246,18 +246,30 @@ def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
     curvature of the tool path (SPEC 7) is returned, then smoothed further inside the
     demonstrations' spread (`smooth_across_scales`) and brought back inside it where it
     lies outside (`into_spread`), given their tool paths ``demo_tools`` (the plan's
-    `Plan.followed_demos` index them)."""
-    a = follow_consensus(plan, robot, grid)
-    b = smooth_walk(plan, robot, grid)
+    `Plan.followed_demos` index them). A stage whose result has more unsafe poses and
+    segments than the walk (`OccupancyGrid.path_safe`) is passed over."""
     from pbd_core.metrics import curvature_stats
 
     def mean_k(p: Plan) -> float:
         return float(curvature_stats(p.tool_positions)["mean"])
 
-    out = a if mean_k(a) <= mean_k(b) else b
+    def unsafe(p: Plan) -> int:
+        if grid is None:
+            return 0
+        poses, segments = grid.path_safe(robot, np.asarray(p.configurations))
+        return int(np.count_nonzero(~poses) + np.count_nonzero(~segments))
+
+    # no smoothing may leave the plan with more unsafe poses and segments than the walk
+    # (none, unless the arm started just outside the swept space)
+    limit = unsafe(plan)
+    smoothed = [p for p in (follow_consensus(plan, robot, grid), smooth_walk(plan, robot, grid))
+                if unsafe(p) <= limit]
+    out = min(smoothed, key=mean_k) if smoothed else plan
     if demo_tools is not None:
-        out = into_spread(smooth_across_scales(out, robot, grid, demo_tools), robot, grid,
-                          demo_tools)
+        for stage in (smooth_across_scales, into_spread):
+            nxt = stage(out, robot, grid, demo_tools)
+            if nxt is not out and unsafe(nxt) <= limit:
+                out = nxt
     return _split_unsafe_segments(out, robot, grid)
 
 

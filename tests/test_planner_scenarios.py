@@ -418,6 +418,22 @@ def test_a_step_whose_segment_fails_the_grid_check_is_not_taken() -> None:
     assert grid.segment_safe(robot, qa[None], q[None])[0]
 
 
+def test_smoothing_keeps_every_segment_a_standing_arm_moved_through() -> None:
+    """On a novice teacher9 set of another seed (``bags/novice/seed3``) the walk from
+    demo_000 (told its demo's sides) stands still at its tool point while the arm moves.
+    The smoothing toward the demos' consensus used to drop those standing poses and join
+    the poses either side by a straight segment that left the occupancy grid; the plan
+    now has no pose or segment outside it, and reaches the goal."""
+    d = BAGS / "novice" / "seed3" / "teacher9"
+    model = Learner(seed=0).fit([read_demonstration(p) for p in iter_demo_dirs(d)])
+    side = {q.id: "a" if 0 in q.demos_a else "b" for q in model.questions
+            if 0 in q.demos_a or 0 in q.demos_b}
+    plan = model.plan(model.start_of("demo_000"), branches=side)
+    assert plan.reached_goal, plan.stop_reason
+    poses, segments = model.grid.path_safe(model.robot, plan.configurations)
+    assert poses.all() and segments.all()
+
+
 def _touch_misses(X: np.ndarray, touch_points: np.ndarray) -> np.ndarray:
     """Per touch point, how close (m) the tool path ``X`` comes to it."""
     return np.min(np.linalg.norm(X[:, None] - touch_points[None], axis=2), axis=0)

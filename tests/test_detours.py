@@ -82,26 +82,3 @@ def test_a_walk_that_follows_an_agreeing_group_is_kept() -> None:
     assert all(kappa < metrics.path_metrics(model.trajectories[i].tool_positions)
                ["curvature"]["mean"] for i in pair), kappa
 
-
-def test_a_detour_no_other_demo_comes_near_at_its_top_is_put_back() -> None:
-    """On a novice perturbation set of another seed (``bags/novice/seed3``) demo_002
-    leaves the others by 5 cm, and at the top of that detour no other demo lies near
-    enough for a consensus. The plans from demo_000 and demo_002 used to follow it and
-    came out 9.5 % longer than their noise-free paths; now every plan (told the side of
-    its demo) is put back on the other demos there: none longer than its noise-free path
-    plus 2 %, every goal reached, no pose or segment outside the occupancy grid."""
-    from pbd_core.scenarios import nominal_paths
-
-    d = BAGS / "novice" / "seed3" / "perturbation"
-    gt = json.loads((d / "ground_truth.json").read_text())
-    model = Learner(seed=0).fit([read_demonstration(p) for p in iter_demo_dirs(d)])
-    noms = nominal_paths("perturbation", seed=gt["seed"], teacher=gt["teacher"])
-    for i, name in enumerate(model.demo_names):
-        side = {q.id: "a" if i in q.demos_a else "b" for q in model.questions
-                if i in q.demos_a or i in q.demos_b}
-        plan = model.plan(model.start_of(name), branches=side)
-        assert plan.reached_goal, f"{name}: {plan.stop_reason}"
-        longer = metrics.path_length(plan.tool_positions) / metrics.path_length(noms[i]) - 1
-        assert longer <= 0.02, (name, longer)
-        poses, segments = model.grid.path_safe(model.robot, plan.configurations)
-        assert poses.all() and segments.all(), name

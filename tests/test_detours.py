@@ -82,3 +82,28 @@ def test_a_walk_that_follows_an_agreeing_group_is_kept() -> None:
     assert all(kappa < metrics.path_metrics(model.trajectories[i].tool_positions)
                ["curvature"]["mean"] for i in pair), kappa
 
+
+
+def test_a_detour_whose_top_no_other_demo_comes_near_is_put_back(
+        artist: tuple[TaskModel, dict[str, str]], monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where a detour takes the walk farther from every other demonstration than
+    `DETOUR_REACH` (a person's 5 cm detour), the poses at its top have no consensus to
+    compare with; the walk is still put back on the other demos across them. Here the
+    reach is narrowed to 2.5 cm, below demo_000's 3 cm detour: the plan from demo_000 keeps to the
+    other left demos, safe, at the goal (on a novice perturbation set of another seed
+    the plans followed such a detour and came out 9.5 % longer than the task)."""
+    from pbd_core import detours
+
+    model, labels = artist
+    names = model.demo_names
+    left = [i for i, n in enumerate(names) if labels[n] == "left"]
+    own, others = left[0], left[1:]
+    monkeypatch.setattr(detours, "DETOUR_REACH", 0.025)
+    assert _distance_to(model, model.trajectories[own].tool_positions, others).max() > 0.025
+    q = model.questions[0]
+    branch = "a" if own in q.bifurcation.partition_a else "b"
+    plan = model.plan(model.trajectories[own].configurations[0], branches={q.id: branch})
+    assert plan.reached_goal
+    poses, segments = model.grid.path_safe(model.robot, plan.configurations)
+    assert poses.all() and segments.all()
+    assert _distance_to(model, plan.tool_positions, others).max() < DETOUR_MIN

@@ -717,7 +717,7 @@ def _make_safe(
     from_safe: bool = True,
     fallback: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, int, bool]:
-    """Sec. 6.3: CheckLine from the previous pose; Correct with the SDF when unsafe.
+    """Sec. 6.3: the segment check from the previous pose; Correct with the SDF when unsafe.
 
     Returns ``(pose, corrections, segment_verified)``. From a safe ``q_prev`` the
     segment to the returned pose always passes the grid check: ``q_new`` itself when
@@ -738,13 +738,10 @@ def _make_safe(
     safe space.
     ``(None, 0, False)`` when none of these is found.
     """
-    last_safe, safe = grid.check_line(robot, q_prev, q_new)
-    if safe:
-        # the line's poses pass; the segment check (`OccupancyGrid.segment_safe`, the one
-        # the plan is held to) also tests the exact midpoint of the segment
-        if bool(grid.segment_safe(robot, q_prev[None], q_new[None])[0]):
-            return q_new, 0, True
-        last_safe = q_prev
+    # the segment check the plan is held to; the line walk only to find how far it is safe
+    if bool(grid.segment_safe(robot, q_prev[None], q_new[None])[0]):
+        return q_new, 0, True
+    last_safe, _ = grid.check_line(robot, q_prev, q_new)
     if not from_safe and bool(grid.poses_safe(robot, q_new[None])[0]):
         return q_new, 0, False
     q_c: np.ndarray | None = None

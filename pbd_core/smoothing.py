@@ -4,6 +4,7 @@ the demonstrated occupancy grid or a segment across it."""
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Sequence
@@ -321,7 +322,11 @@ def smooth_across_scales(
     new_failures = _NewGridFailures(robot, grid, Q0)
     index = np.arange(n)
 
-    demo_turns: dict[int, list[np.ndarray]] = {}  # `_demo_turns` per chord, once
+    @functools.cache
+    def turns_over(m: int) -> list[np.ndarray]:
+        """`_demo_turns` over ``m`` points, found once per plan."""
+        return _demo_turns(spread, m)
+
     demo_corners = [_demo_corners(D) for D in spread.demos]
 
     def poses_pass(Q: np.ndarray, at: np.ndarray = index) -> np.ndarray:
@@ -340,7 +345,7 @@ def smooth_across_scales(
 
         X_in = np.asarray(robot.tool_positions(Q_in), dtype=np.float64)
         nearest = [tree.query(X_in) for tree in spread.trees]
-        backs = _task_turn_backs(X_in, nearest, spread)
+        backs = _task_turn_backs(X_in, nearest, spread, turns_over(2))
         corner = _apexes(X_in, _demos_corner(nearest, spread, demo_corners))
         ends = np.union1d(np.union1d(backs, corner), [0, n - 1])
         paths = np.stack([X_in] + [_smooth_pieces(X_in, ends, w, backs, spread.reach)
@@ -353,11 +358,9 @@ def smooth_across_scales(
             if at.size == 0:
                 break
             # a turn of the task: the plan and most of the demos near it turn there
-            if m not in demo_turns:
-                demo_turns[m] = _demo_turns(spread, m)
             ok = poses_pass(lift(paths[k, at], at), at) & (
                 _turn_within_pieces(X_in, ends, m)[at]
-                | _demos_turn_within(nearest, spread, m, turns=demo_turns[m])[at])
+                | _demos_turn_within(nearest, spread, m, turns=turns_over(m))[at])
             width[at[ok]] = k
         for _ in range(int(rounds)):
             # the widest widths that change by at most one rung per ``slope`` steps
@@ -484,6 +487,21 @@ def _demo_turns(spread: LocalSpread, m: int, deg: float = SCALE_TURN) -> list[np
     return out
 
 
+def _near_demos_flagged(nearest: Sequence[tuple[np.ndarray, np.ndarray]],
+                        spread: LocalSpread,
+                        flags: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Per plan point, how many demos lie within the spread's reach of it and how many of
+    those are flagged (``flags``: per demo, per point) at their point nearest it
+    (``nearest``: per demo, the distance and index of that point)."""
+    flagged = np.zeros(len(nearest[0][0]))
+    near = np.zeros_like(flagged)
+    for flag, (dist, t) in zip(flags, nearest, strict=True):
+        local = dist <= spread.reach
+        flagged += local & flag[t]
+        near += local
+    return flagged, near
+
+
 def _demos_turn_within(nearest: Sequence[tuple[np.ndarray, np.ndarray]],
                        spread: LocalSpread, m: int,
                        turns: Sequence[np.ndarray] | None = None) -> np.ndarray:
@@ -494,14 +512,8 @@ def _demos_turn_within(nearest: Sequence[tuple[np.ndarray, np.ndarray]],
     ``turns``: `_demo_turns` of ``spread`` and ``m``, when already known). A turn of
     the task (a touch, out and back) is one all the demos make; one demo's backtrack is
     not."""
-    if turns is None:
-        turns = _demo_turns(spread, m)
-    turning = np.zeros(len(nearest[0][0]))
-    near = np.zeros_like(turning)
-    for demo_turns, (dist, t) in zip(turns, nearest, strict=True):
-        local = dist <= spread.reach
-        turning += local & demo_turns[t]
-        near += local
+    turning, near = _near_demos_flagged(
+        nearest, spread, _demo_turns(spread, m) if turns is None else turns)
     return 2.0 * turning < np.maximum(near, 1.0)
 
 
@@ -531,12 +543,7 @@ def _demos_corner(nearest: Sequence[tuple[np.ndarray, np.ndarray]], spread: Loca
     """Per plan point, whether most of the demos within the spread's reach of it (at
     least two) turn a corner at their point nearest it (``corners``: `_demo_corners` of
     each demo of ``spread``)."""
-    count = np.zeros(len(nearest[0][0]))
-    near = np.zeros_like(count)
-    for corner, (dist, t) in zip(corners, nearest, strict=True):
-        local = dist <= spread.reach
-        count += local & corner[t]
-        near += local
+    count, near = _near_demos_flagged(nearest, spread, corners)
     return (2.0 * count > near) & (near >= 2)
 
 
@@ -562,12 +569,12 @@ def _apexes(X: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def _task_turn_backs(X: np.ndarray, nearest: Sequence[tuple[np.ndarray, np.ndarray]],
-                     spread: LocalSpread) -> np.ndarray:
+                     spread: LocalSpread, turns: Sequence[np.ndarray]) -> np.ndarray:
     """The apexes of the plan's turns by more than `consensus.TURN_BACK_DEG` (between the
     chords two points either side) where most of the demos near it turn by more than
-    `SCALE_TURN` too: a touch, out and back, that the task makes, not one demo's
-    backtrack."""
-    task = ~_demos_turn_within(nearest, spread, 2)
+    `SCALE_TURN` too (``turns``: `_demo_turns` of ``spread`` over two points): a touch,
+    out and back, that the task makes, not one demo's backtrack."""
+    task = ~_demos_turn_within(nearest, spread, 2, turns=turns)
     return _apexes(X, task & (_turn_cos(X, 2) < math.cos(math.radians(TURN_BACK_DEG))))
 
 
@@ -576,9 +583,9 @@ def _smooth_pieces(X: np.ndarray, ends: np.ndarray, width: float, backs: np.ndar
     """``X`` (n, 3) smoothed by `_smooth_fixed_ends` piece by piece between the
     consecutive points ``ends`` (its corners and turn-backs, first and last point
     included), so no Gaussian reaches across a corner. After a turn-back of ``backs``
-    whose way out runs within 2 `RETRACE_MATCH` of its way in (reversed, at the same
-    share of the arc), the path goes back exactly along the smoothed way in, and the
-    piece after starts where that way began."""
+    whose way out runs within ``reach`` of its way in (reversed, at the same share of
+    the arc), the path goes back exactly along the smoothed way in, and the piece after
+    starts where that way began."""
     out, src = X.copy(), X.copy()
     for k in range(len(ends) - 1):
         s, e = int(ends[k]), int(ends[k + 1])

@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 from pbd_core import metrics
 from pbd_core.detours import DETOUR_MIN
 from pbd_core.model import Learner, TaskModel
+from pbd_core.plan import Plan
 from pbd_msgs_py.read import iter_demo_dirs, read_demonstration
 
 BAGS = Path(__file__).resolve().parents[1] / "bags"
@@ -33,6 +34,18 @@ def _distance_to(model: TaskModel, X: np.ndarray, demos: list[int]) -> np.ndarra
     return cKDTree(tools).query(X)[0]
 
 
+def _safe_plan_from(model: TaskModel, own: int) -> Plan:
+    """The plan from demo ``own``'s start on its side of the first question, asserted to
+    reach the goal with every pose and segment in the occupancy grid."""
+    q = model.questions[0]
+    branch = "a" if own in q.bifurcation.partition_a else "b"
+    plan = model.plan(model.trajectories[own].configurations[0], branches={q.id: branch})
+    assert plan.reached_goal
+    poses, segments = model.grid.path_safe(model.robot, plan.configurations)
+    assert poses.all() and segments.all()
+    return plan
+
+
 def test_a_plan_from_a_demo_with_a_detour_follows_the_other_demos(
         artist: tuple[TaskModel, dict[str, str]]) -> None:
     model, labels = artist
@@ -43,12 +56,7 @@ def test_a_plan_from_a_demo_with_a_detour_follows_the_other_demos(
     # the detour: demo_000 lies 3 cm and more from both other left demos for a stretch
     own_tool = model.trajectories[own].tool_positions
     assert _distance_to(model, own_tool, others).max() > 0.03
-    q = model.questions[0]
-    branch = "a" if own in q.bifurcation.partition_a else "b"
-    plan = model.plan(model.trajectories[own].configurations[0], branches={q.id: branch})
-    assert plan.reached_goal
-    poses, segments = model.grid.path_safe(model.robot, plan.configurations)
-    assert poses.all() and segments.all()
+    plan = _safe_plan_from(model, own)
     X = plan.tool_positions
     assert _distance_to(model, X, others).max() < DETOUR_MIN, "the plan took the detour"
     # and it is shorter than the demonstration it started from, which took it
@@ -100,10 +108,5 @@ def test_a_detour_whose_top_no_other_demo_comes_near_is_put_back(
     own, others = left[0], left[1:]
     monkeypatch.setattr(detours, "DETOUR_REACH", 0.025)
     assert _distance_to(model, model.trajectories[own].tool_positions, others).max() > 0.025
-    q = model.questions[0]
-    branch = "a" if own in q.bifurcation.partition_a else "b"
-    plan = model.plan(model.trajectories[own].configurations[0], branches={q.id: branch})
-    assert plan.reached_goal
-    poses, segments = model.grid.path_safe(model.robot, plan.configurations)
-    assert poses.all() and segments.all()
+    plan = _safe_plan_from(model, own)
     assert _distance_to(model, plan.tool_positions, others).max() < DETOUR_MIN

@@ -31,7 +31,10 @@ Robustness beyond the thesis (SPEC 4):
   ended up to ``delta2 // 2`` points before it joins its partition when the cut
   with it keeps the other demos' sides. A demo that did not follow the others into the cut (linked
   over less than half of the ``delta2`` points before it: a section of another
-  strategy arriving there) takes no part in it.
+  strategy arriving there) takes no part in it;
+* a demo that came into a split with both sides and leaves on its own (a person's
+  detour or drift where the strategies part) has no links after it to be cut by: it
+  joins the side its next points lie nearer to (`_with_strays`).
 """
 
 from __future__ import annotations
@@ -48,6 +51,12 @@ from pbd_core.neighbor_graph import NeighborGraph
 
 EXACT_MAX = 20
 """Largest vertex count for which ``normalized_cut`` enumerates every partition."""
+STRAY_WINDOW = 2
+"""Look-ahead (in ``delta2`` windows) over which `_with_strays` compares a demo that came
+into a split with both sides but was linked to neither after it with each side's demos."""
+STRAY_VOTE = 0.8
+"""Share of a stray demo's look-ahead points that must lie nearer one side's demos than
+the other's for `_with_strays` to put it on that side."""
 
 _CHUNK_ELEMENTS = 1 << 22
 
@@ -508,7 +517,8 @@ def detect_bifurcations(
 
     if not accepted:
         return []
-    return _coalesce(accepted, cands, missing, M_c, win_lo_c, win_hi_c, has_c, lay, delta1)
+    found = _coalesce(accepted, cands, missing, M_c, win_lo_c, win_hi_c, has_c, lay, delta1)
+    return found if points is None else [_with_strays(b, lay, points, delta2) for b in found]
 
 
 def _cut_trials(
@@ -771,6 +781,65 @@ def _coalesce(
         out.append(Bifurcation(hood, grp["a"], grp["b"], score, split, grp["kind"]))
     out.sort(key=lambda b: (_earliness(b, lengths), b.partition_a, b.partition_b))
     return out
+
+
+def _with_strays(b: Bifurcation, lay: _Layout, points: np.ndarray, delta2: int) -> Bifurcation:
+    """``b`` with the demos the cut left out that came into its split with both sides
+    put on the side they went on with.
+
+    A person's demo that leaves the bundle for a detour or a drift right where the
+    strategies part is linked to demos of both sides over the ``delta2`` points before
+    the split, and to none just after it: the metagraph has no links to place it by
+    (Alg 7.2), so the cut leaves it out, and a plan from it would follow it alone. A
+    demo left out of the cut that was linked to demos of both sides before it joins the
+    side whose demos its next ``STRAY_WINDOW * delta2`` points lie nearer to, point by
+    point in the graph's space, when at least ``STRAY_VOTE`` of them agree; its split
+    index is its last point linked into the split. A demo linked only to one side, or to
+    neither, before the split (one arriving from another strategy, or the demos of an
+    earlier branch at a nested split) is not touched; nor is a singleton strategy's
+    split."""
+    if b.kind != "cut":
+        return b
+    sides = (b.partition_a, b.partition_b)
+    before = np.zeros(lay.P, dtype=bool)
+    for d, i in b.split_index.items():
+        at = int(lay.offsets[d]) + i
+        before[max(int(lay.offsets[d]), at - delta2) : at + 1] = True
+    ahead = STRAY_WINDOW * delta2
+    trees = []
+    for side in sides:
+        ids = [np.arange(int(lay.offsets[d]) + b.split_index[d] + 1,
+                         min(int(lay.offsets[d]) + b.split_index[d] + 1 + ahead + delta2,
+                             int(lay.offsets[d + 1])))
+               for d in side]
+        trees.append(cKDTree(points[np.concatenate(ids)]) if sum(map(len, ids)) else None)
+    if trees[0] is None or trees[1] is None:
+        return b
+    u, v = lay.links[:, 0], lay.links[:, 1]
+    added: list[list[int]] = [[], []]
+    split = dict(b.split_index)
+    for d in range(lay.T):
+        if d in split:
+            continue
+        into_u = (lay.demo[u] == d) & before[v]
+        into_v = (lay.demo[v] == d) & before[u]
+        mine = np.r_[u[into_u], v[into_v]]
+        theirs = set(lay.demo[np.r_[v[into_u], u[into_v]]].tolist())
+        if not (theirs & set(sides[0]) and theirs & set(sides[1])):
+            continue
+        z = int(mine.max())
+        nxt = np.arange(z + 1, min(z + 1 + ahead, int(lay.offsets[d + 1])))
+        if len(nxt) < delta2:
+            continue
+        nearer_a = np.mean(trees[0].query(points[nxt])[0] < trees[1].query(points[nxt])[0])
+        side = 0 if nearer_a >= STRAY_VOTE else 1 if nearer_a <= 1.0 - STRAY_VOTE else None
+        if side is not None:
+            added[side].append(d)
+            split[d] = int(lay.index[z])
+    if not added[0] and not added[1]:
+        return b
+    a, bb = (tuple(sorted(s + tuple(x))) for s, x in zip(sides, added, strict=True))
+    return Bifurcation(b.neighborhood, a, bb, b.score, dict(sorted(split.items())), b.kind)
 
 
 def _first_linked(

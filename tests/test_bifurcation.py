@@ -98,6 +98,16 @@ def ragged(seed: int, early: int, *, k: int = 40) -> list[np.ndarray]:
     return trajs
 
 
+def drifting(seed: int, *, k: int = 40, off: int = 25) -> list[np.ndarray]:
+    """``two_groups`` where demo 2 runs beside its group (0, 1), out of reach of every
+    other demo, from the split for ``off`` points (a person's drift or detour where the
+    strategies part), then joins it again."""
+    trajs = two_groups(seed, k=k)
+    x = trajs[2][:, 0]
+    trajs[2][:, 1] -= 1.5 * np.clip(np.minimum(x - k + 3, k + off - x) / 2, 0, 1)
+    return trajs
+
+
 def arriving(seed: int, *, k: int = 40) -> list[np.ndarray]:
     """``two_groups`` and a seventh demo that runs far from all of them and joins the
     second group at the split."""
@@ -294,6 +304,14 @@ def test_demo_leaving_its_group_a_little_early_stays_in_its_branch(seed: int,
     bifs = detect_bifurcations(g)
     assert [(b.partition_a, b.partition_b) for b in bifs] == [((0, 1, 2), (3, 4, 5))]
     assert 40 - early - 2 <= bifs[0].split_index[2] <= 46
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_demo_going_its_own_way_from_the_split_is_on_the_side_it_goes_with(seed: int) -> None:
+    g = radius_graph(drifting(seed), drop=0.2, seed=seed)
+    bifs = detect_bifurcations(g)
+    assert [(b.partition_a, b.partition_b) for b in bifs] == [((0, 1, 2), (3, 4, 5))]
+    assert 34 <= bifs[0].split_index[2] <= 42
 
 
 @pytest.mark.parametrize("seed", range(3))

@@ -110,3 +110,30 @@ def test_a_detour_whose_top_no_other_demo_comes_near_is_put_back(
     assert _distance_to(model, model.trajectories[own].tool_positions, others).max() > 0.025
     plan = _safe_plan_from(model, own)
     assert _distance_to(model, plan.tool_positions, others).max() < DETOUR_MIN
+
+
+def test_a_demo_drifting_off_where_the_strategies_part_is_asked_about_and_put_back(
+        tmp_path: Path) -> None:
+    """A novice gap set (seed 5, written to bags and read back): demo_000, a near demo,
+    drifts 7-10 mm off the other near demos from where the two clusters part, so it is
+    linked to no demo after the split, and then makes a 4 cm detour. The question still
+    asks about it on the near side, and its plan keeps to the other near demos: no
+    longer than its noise-free path plus 2 % (it was 6.5 % longer), safe, at the goal."""
+    from pbd_core.scenarios import generate, nominal_paths
+    from pbd_msgs_py.scenario_bags import write_scenario
+
+    scenario = generate("gap", seed=5, teacher="novice")
+    dirs = write_scenario(scenario, tmp_path / "gap")
+    model = Learner(seed=0).fit([read_demonstration(p) for p in dirs])
+    names = model.demo_names
+    near = sorted(i for i, n in enumerate(names) if scenario.label_of(n) == "near")
+    far = sorted(i for i, n in enumerate(names) if scenario.label_of(n) == "far")
+    assert names[near[0]] == "demo_000"
+    (q,) = model.questions
+    assert {q.bifurcation.partition_a, q.bifurcation.partition_b} == {tuple(near), tuple(far)}
+    own, others = near[0], near[1:]
+    assert _distance_to(model, model.trajectories[own].tool_positions, others).max() > 0.03
+    plan = _safe_plan_from(model, own)
+    assert _distance_to(model, plan.tool_positions, others).max() < DETOUR_MIN
+    nominal = nominal_paths("gap", seed=5, teacher="novice")[own]
+    assert plan.tool_path_length <= 1.02 * metrics.path_length(nominal)

@@ -791,13 +791,13 @@ def _with_strays(b: Bifurcation, lay: _Layout, points: np.ndarray, delta2: int) 
     strategies part is linked to demos of both sides over the ``delta2`` points before
     the split, and to none just after it: the metagraph has no links to place it by
     (Alg 7.2), so the cut leaves it out, and a plan from it would follow it alone. A
-    demo left out of the cut that was linked to demos of both sides before it joins the
-    side whose demos its next ``STRAY_WINDOW * delta2`` points lie nearer to, point by
-    point in the graph's space, when at least ``STRAY_VOTE`` of them agree; its split
-    index is its last point linked into the split. A demo linked only to one side, or to
-    neither, before the split (one arriving from another strategy, or the demos of an
-    earlier branch at a nested split) is not touched; nor is a singleton strategy's
-    split."""
+    demo left out of the cut that was linked to demos of both sides before it, and to
+    none of the split's demos over the ``delta2`` points after its last link into it,
+    joins the side whose demos its next ``STRAY_WINDOW * delta2`` points lie nearer to,
+    point by point in the graph's space, when at least ``STRAY_VOTE`` of them agree; its
+    split index is that last link's point. A demo linked only to one side, or to neither,
+    before the split (one arriving from another strategy, or the demos of an earlier
+    branch at a nested split) is not touched; nor is a singleton strategy's split."""
     if b.kind != "cut":
         return b
     sides = (b.partition_a, b.partition_b)
@@ -816,6 +816,7 @@ def _with_strays(b: Bifurcation, lay: _Layout, points: np.ndarray, delta2: int) 
     if trees[0] is None or trees[1] is None:
         return b
     u, v = lay.links[:, 0], lay.links[:, 1]
+    involved = np.array(b.demos)
     added: list[list[int]] = [[], []]
     split = dict(b.split_index)
     for d in range(lay.T):
@@ -831,6 +832,10 @@ def _with_strays(b: Bifurcation, lay: _Layout, points: np.ndarray, delta2: int) 
         nxt = np.arange(z + 1, min(z + 1 + ahead, int(lay.offsets[d + 1])))
         if len(nxt) < delta2:
             continue
+        just_after = np.zeros(lay.P, dtype=bool)
+        just_after[nxt[:delta2]] = True
+        if np.isin(np.r_[lay.demo[v[just_after[u]]], lay.demo[u[just_after[v]]]], involved).any():
+            continue  # it went on with some of them: the cut had its links to place it by
         nearer_a = np.mean(trees[0].query(points[nxt])[0] < trees[1].query(points[nxt])[0])
         side = 0 if nearer_a >= STRAY_VOTE else 1 if nearer_a <= 1.0 - STRAY_VOTE else None
         if side is not None:

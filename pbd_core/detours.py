@@ -47,16 +47,16 @@ DETOUR_REACH = 0.06
 consensus of `consensus_of_all` (the largest detours of a person's demos, 5 cm)."""
 DETOUR_MIN_POSES = 3
 """Shortest run of poses off the consensus that is taken for a detour."""
-DETOUR_SAVING = 0.002
-"""Least the tool path must shorten (m) for a stretch to be put back on an agreeing
-demonstration: a detour is a way around (one of 1 cm over 5 cm of path adds 4 mm); a
-walk that is as short as the others' way is another reading of the task (a drift that
-two demos share), not a detour."""
 DETOUR_MAX_SHARE = 0.5
 """Largest share of the walk a detour may take, its poses off the consensus and those at
 its top where none is known (a walk that is mostly off the consensus is another strategy,
-not a detour). The drift that may lead into a detour and out of it does not count: the
-replacement runs from wherever the walk passes near the agreeing demonstration."""
+not a detour), and a replacement, unless `DETOUR_LEAD` allows it more."""
+DETOUR_LEAD = 1.0
+"""How far before a detour and after it (in lengths of the detour, in poses) the walk may
+switch onto the agreeing demonstration: the drift of a few millimetres that leads a
+person's demo into a detour keeps the walk off every other demo until the detour, so the
+switch can come that much earlier and later; a replacement this much longer than the
+detour, and longer than `DETOUR_MAX_SHARE` of the walk, is not put back."""
 
 
 @dataclass(frozen=True)
@@ -163,7 +163,8 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
             lo -= 1
         while hi < n - 1 and not near[hi]:
             hi += 1
-        if not (near[lo] and near[hi]) or _off_stretch(far | ~known, a, b) > DETOUR_MAX_SHARE * n:
+        off = _off_stretch(far | ~known, a, b)
+        if not (near[lo] and near[hi]) or off > DETOUR_MAX_SHARE * n:
             continue
         floor = out[-1].stop if out else 1
         if lo <= floor:
@@ -173,14 +174,11 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
             lenders[np.unique(ctx.demo[h])] += 1.0
         if np.count_nonzero(lenders >= 0.5 * (b - a)) >= 2:
             continue
-        detour = _along_agreeing_demo(ctx, robot, grid, agree, Q, X, a, b, floor)
+        longest = int(max(DETOUR_MAX_SHARE * n, (1.0 + 2.0 * DETOUR_LEAD) * off))
+        detour = _along_agreeing_demo(ctx, robot, grid, agree, Q, X, a, b, floor, longest)
         if detour is not None:
             out.append(detour)
     return out
-
-
-def _length(P: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum())
 
 
 def _off_stretch(off: np.ndarray, a: int, b: int) -> int:
@@ -197,12 +195,12 @@ def _off_stretch(off: np.ndarray, a: int, b: int) -> int:
 
 def _along_agreeing_demo(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
                          agree: AllConsensus, Q: np.ndarray, X: np.ndarray, a: int, b: int,
-                         floor: int) -> Detour | None:
+                         floor: int, longest: int) -> Detour | None:
     """The walk off the consensus on ``a..b-1`` replaced by the recorded poses of the
     agreeing demonstration nearest the consensus there, switched onto where the walk
     passes within `SWITCH_REACH` of it before ``a`` (not before pose ``floor``) and off
-    after ``b``, each pose and segment checked, when its tool path is shorter by at least
-    `DETOUR_SAVING` (a detour is a way around); None when no demonstration allows it."""
+    after ``b``, at most ``longest`` poses apart, each pose and segment checked; None when
+    no demonstration allows it."""
     centres = agree.centre[a:b]
     counted = agree.points[a:b]
     order = []
@@ -219,13 +217,11 @@ def _along_agreeing_demo(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid 
         ids, tree = kept
         dist, nn = tree.query(X)
         cand_in = [k for k in range(a - 1, floor - 1, -1) if dist[k] <= SWITCH_REACH]
-        cand_out = [k for k in range(b, len(X) - 1) if dist[k] <= SWITCH_REACH]
+        cand_out = [k for k in range(b, min(len(X) - 1, a + longest))
+                    if dist[k] <= SWITCH_REACH]
         for k_in, i_in, k_out, i_out in _switches(ctx, robot, grid, Q, ids, nn, cand_in,
-                                                  cand_out):
+                                                  cand_out, longest):
             pts = ids[i_in:i_out + 1]
-            if _length(np.vstack([X[k_in], ctx.tool_positions[pts], X[k_out]])) > _length(
-                    X[k_in:k_out + 1]) - DETOUR_SAVING:
-                continue  # not a way around: the demos part (a drift two of them share)
             if grid is not None:  # the recorded poses, and every step between them (a
                 # retrace the walk skips leaves two recorded poses next to each other)
                 full = np.concatenate([Q[k_in:k_in + 1], ctx.configurations[pts],
@@ -244,11 +240,11 @@ def _along_agreeing_demo(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid 
 
 
 def _switches(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None, Q: np.ndarray,
-              ids: np.ndarray, nn: np.ndarray, cand_in: list[int],
-              cand_out: list[int]) -> Iterator[tuple[int, int, int, int]]:
+              ids: np.ndarray, nn: np.ndarray, cand_in: list[int], cand_out: list[int],
+              longest: int) -> Iterator[tuple[int, int, int, int]]:
     """The walk poses where the switch onto and off a demonstration (its usable points
     ``ids``, the nearest of each walk pose ``nn``) can be made, latest switch on and
-    earliest switch off first, with the demonstration's
+    earliest switch off first, at most ``longest`` poses apart, with the demonstration's
     points there: ``(k_in, i_in, k_out, i_out)``, ``i_in < i_out``, both switching
     segments passing the grid checks."""
 
@@ -261,7 +257,7 @@ def _switches(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None, Q: 
             continue
         for k_out in cand_out:
             i_out = int(nn[k_out])
-            if i_out > i_in and safe(
+            if k_out - k_in <= longest and i_out > i_in and safe(
                     ctx.configurations[ids[i_out]], Q[k_out]):
                 yield k_in, i_in, k_out, i_out
                 break

@@ -20,7 +20,7 @@ from pbd_core.consensus import (
     smoothing_spline,
     tool_move_steps,
 )
-from pbd_core.metrics import LocalSpread
+from pbd_core.metrics import LocalSpread, spread_excess
 from pbd_core.occupancy import OccupancyGrid
 from pbd_core.plan import Plan
 from pbd_core.protocols import Robot
@@ -247,8 +247,10 @@ def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
     curvature of the tool path (SPEC 7) is returned, then smoothed further inside the
     demonstrations' spread (`smooth_across_scales`) and brought back inside it where it
     lies outside (`into_spread`), given their tool paths ``demo_tools`` (the plan's
-    `Plan.followed_demos` index them). A stage whose result has more unsafe poses and
-    segments than the walk (`OccupancyGrid.path_safe`) is passed over."""
+    `Plan.followed_demos` index them). Where the smoother one ends outside the demos'
+    local spread, the other is taken through the same stages, and the one inside (or
+    nearer inside) is returned. A stage whose result has more unsafe poses and segments
+    than the walk (`OccupancyGrid.path_safe`) is passed over."""
     from pbd_core.metrics import curvature_stats
 
     def mean_k(p: Plan) -> float:
@@ -265,13 +267,41 @@ def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
     limit = unsafe(plan)
     smoothed = [p for p in (follow_consensus(plan, robot, grid), smooth_walk(plan, robot, grid))
                 if unsafe(p) <= limit]
-    out = min(smoothed, key=mean_k) if smoothed else plan
-    if demo_tools is not None:
+    if demo_tools is None or not smoothed:
+        out = min(smoothed, key=mean_k) if smoothed else plan
+        return _split_unsafe_segments(out, robot, grid)
+
+    def finished(p: Plan) -> Plan:
         for stage in (smooth_across_scales, into_spread):
-            nxt = stage(out, robot, grid, demo_tools)
-            if nxt is not out and unsafe(nxt) <= limit:
-                out = nxt
+            nxt = stage(p, robot, grid, demo_tools)
+            if nxt is not p and unsafe(nxt) <= limit:
+                p = nxt
+        return p
+
+    # the smoother first; the other where the smoother one ends outside the demos' local
+    # spread (`smooth_walk` is held to the walk's path, not to the demos: at a corner the
+    # walk cut it can carry a pose out the way the walk went, too far for `into_spread`)
+    tried: list[tuple[float, Plan]] = []
+    for p in sorted(smoothed, key=mean_k):
+        out = finished(p)
+        excess = _spread_excess(out, robot, demo_tools)
+        if excess <= 0.0:
+            break
+        tried.append((excess, out))
+    else:
+        out = min(tried, key=lambda t: t[0])[1]
     return _split_unsafe_segments(out, robot, grid)
+
+
+def _spread_excess(p: Plan, robot: Robot, demo_tools: Sequence[np.ndarray]) -> float:
+    """How far (m) ``p`` leaves the local spread of the demos it followed
+    (`metrics.spread_excess`); 0 for a robot seen from a task frame (the demos' tool paths
+    lie in another frame) or a plan that followed none."""
+    followed = p.followed_demos()
+    if robot.task_frame is not None or not followed:
+        return 0.0
+    return spread_excess(robot.tool_positions(p.configurations),
+                         [np.asarray(demo_tools[j], dtype=np.float64) for j in followed])
 
 
 def smooth_across_scales(

@@ -434,6 +434,40 @@ def test_smoothing_keeps_every_segment_a_standing_arm_moved_through() -> None:
     assert poses.all() and segments.all()
 
 
+def test_a_plan_ends_inside_the_spread_where_the_smoother_smoothing_would_leave_it(
+        tmp_path: Path) -> None:
+    """A novice maze set of seed 11 (written to bags and read back): at a corner the walk
+    from demo_000 cuts, `smooth_walk` (the smoother of the two smoothings) carries a pose
+    0.9 mm outside the demos' local spread, too far for `into_spread` to bring back. The
+    plan is then made from the other smoothing: every point inside the spread, every
+    pose and segment in the occupancy grid, at the goal."""
+    from pbd_core.consensus import follow_consensus
+    from pbd_core.scenarios import generate
+    from pbd_core.smoothing import into_spread, smooth_across_scales, smooth_walk
+    from pbd_msgs_py.scenario_bags import write_scenario
+
+    dirs = write_scenario(generate("maze", seed=11, teacher="novice"), tmp_path / "maze")
+    model = Learner(seed=0).fit([read_demonstration(p) for p in dirs])
+    robot, grid = model.robot, model.grid
+    tools = [t.tool_positions for t in model.trajectories]
+    walk = model.plan(model.start_of("demo_000"), smooth_result=False)
+    followed = [tools[j] for j in walk.followed_demos()]
+
+    def excess(p: Plan) -> float:
+        return metrics.spread_excess(robot.tool_positions(p.configurations), followed)
+
+    by_walk, by_consensus = smooth_walk(walk, robot, grid), follow_consensus(walk, robot, grid)
+    k = [metrics.curvature_stats(p.tool_positions)["mean"] for p in (by_walk, by_consensus)]
+    assert k[0] < k[1]  # the smoother one
+    assert excess(into_spread(smooth_across_scales(by_walk, robot, grid, tools),
+                              robot, grid, tools)) > 0.0005
+    plan = model.plan(model.start_of("demo_000"))
+    assert plan.reached_goal, plan.stop_reason
+    assert excess(plan) <= 0.0
+    poses, segments = grid.path_safe(robot, plan.configurations)
+    assert poses.all() and segments.all()
+
+
 def _touch_misses(X: np.ndarray, touch_points: np.ndarray) -> np.ndarray:
     """Per touch point, how close (m) the tool path ``X`` comes to it."""
     return np.min(np.linalg.norm(X[:, None] - touch_points[None], axis=2), axis=0)

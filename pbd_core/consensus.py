@@ -461,7 +461,7 @@ TURN_BACK_DEG = 120.0
 turning back on itself there (the bumper's touch points)."""
 
 
-def _turn_backs(X: np.ndarray) -> np.ndarray:
+def turning_back(X: np.ndarray) -> np.ndarray:
     """Per point of a path, whether the path turns back on itself there (by more than
     `TURN_BACK_DEG` over two steps either side, coming back within 1.5 steps)."""
     out = np.zeros(len(X), dtype=bool)
@@ -484,12 +484,12 @@ RETRACE_MATCH = 0.003
 
 def _retrace_turn_backs(robot: Robot, grid: OccupancyGrid, Q: np.ndarray, walk_tool: np.ndarray,
                         unsafe_before: np.ndarray) -> np.ndarray:
-    """Where the demonstrations turn back on themselves (`_turn_backs` of the walk: a
+    """Where the demonstrations turn back on themselves (`turning_back` of the walk: a
     touch point) the plan goes back out exactly the way it came in, as the task does:
     the poses after the turn repeat those before it, in reverse, as far as the two ways
     run within `RETRACE_MATCH` of each other and every segment of the way out passes the
     grid check."""
-    turn = _turn_backs(walk_tool)
+    turn = turning_back(walk_tool)
     if not turn.any():
         return Q
     tool = np.asarray(robot.tool_positions(Q), dtype=np.float64)
@@ -681,7 +681,7 @@ def follow_consensus(
     walk[[0, -1]] = True
     # where the walk turns back on itself (a touch point) it keeps its own poses: the
     # cross-section of the demos is undefined there, and the turn is the task
-    walk |= np.convolve(_turn_backs(tool0), np.ones(3), mode="same") > 0
+    walk |= np.convolve(turning_back(tool0), np.ones(3), mode="same") > 0
     lo = np.minimum(lo, anchor)
     hi = np.maximum(hi, anchor)
     Q = None

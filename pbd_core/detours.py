@@ -35,6 +35,10 @@ DETOUR_MIN = 0.01
 """Distance (m) of the walk's tool point from the consensus of the other demonstrations
 beyond which the walk is following one demonstration's detour: more than the slow drift
 between a person's demos (3-8 mm), less than their detours and corrections (1-5 cm)."""
+DETOUR_SHARED = 0.015
+"""Distance (m) from the walk's tool point within which a neighbour lent by another
+demonstration shows that demonstration going the walk's way: the drift between a
+person's demos (3-8 mm) with room to spare, short of the top of a detour (1-5 cm off)."""
 DETOUR_JOIN = 0.003
 """Distance (m) from the consensus within which the walk is back on it: the stretch
 replaced lies between two such poses."""
@@ -133,9 +137,10 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
     """The stretches of the walk ``Q`` (its neighbours per pose: ``history``) that follow
     one demonstration off the others' consensus, each with the recorded poses of the
     agreeing demonstration nearest the consensus that replace it (see the module). A
-    stretch where two or more demonstrations lend the walk its neighbours is theirs in
-    common (another way of doing the task, before a question separates it), not a
-    detour."""
+    stretch where two or more demonstrations lend the walk neighbours that lie along it
+    (within `DETOUR_SHARED` of its tool point; the graph may link a detour to demos
+    centimetres away) is theirs in common (another way of doing the task, before a
+    question separates it), not a detour."""
     n = len(Q)
     if n < 2 * DETOUR_MIN_POSES + 2 or robot.task_frame is not None:
         # (in a task frame the recorded poses are those of the rig where it stood then)
@@ -170,7 +175,9 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
         if lo <= floor:
             continue
         lenders = np.zeros(ctx.n_demos)
-        for h in history[a:b]:
+        for k in range(a, b):  # the demos whose lent points lie along the walk there
+            h = history[k]
+            h = h[np.linalg.norm(ctx.tool_positions[h] - X[k], axis=1) <= DETOUR_SHARED]
             lenders[np.unique(ctx.demo[h])] += 1.0
         if np.count_nonzero(lenders >= 0.5 * (b - a)) >= 2:
             continue

@@ -19,6 +19,7 @@ from pbd_core.consensus import (
     lift_to_tool_path,
     smoothing_spline,
     tool_move_steps,
+    turning_back,
 )
 from pbd_core.metrics import LocalSpread, spread_excess
 from pbd_core.occupancy import OccupancyGrid
@@ -60,6 +61,11 @@ width of `smooth_across_scales` (between the chords to the points two widths bef
 after): a wider Gaussian would pull the path in at a reversal or a sharp corner of the
 task (a touch, out and back). Where only the plan or one demo turns back (a backtrack
 the walk followed) it is smoothed away."""
+TOUCH_SHARE = 0.75
+"""Least share of the demonstrations near a turn-back of the walk (and at least two) that
+turn back there too for `smooth_walk` to hold it as a touch of the task: every demo
+touches, while a person's backtracks of 1-5 cm fall where they may, and where a corridor
+leaves no room two of three demos may back up near each other."""
 CORNER_CHORD = 0.01
 """Arc length (m) either side of a demonstrated point over which `smooth_across_scales`
 measures the demo's turn there, to find the corners of the task."""
@@ -174,6 +180,7 @@ def smooth_walk(
     tolerance: float = SMOOTH_TOLERANCE,
     rounds: int = SMOOTH_ROUNDS,
     passes: int = SMOOTH_PASSES,
+    turn_backs: np.ndarray | None = None,
 ) -> Plan:
     """Smooth a finished plan without leaving the safe space or the demonstrations.
 
@@ -188,7 +195,9 @@ def smooth_walk(
     smoothly instead of kinking. A pass that finds no spline passing every check within
     ``rounds`` keeps its input; a pose or segment already unsafe in the unsmoothed plan
     (an arm started just outside the swept space) is not held against it. The ends stay
-    fixed; at the task's own sharp turns (`WALK_CORNER_CURVATURE`) a pose moves at most
+    fixed; at the task's own sharp turns (`WALK_CORNER_CURVATURE`) and at its turn-backs
+    (a touch point: the poses ``turn_backs``, by default wherever the walk turns back on
+    itself, `consensus.TURN_BACK_DEG`) a pose and the two beside it move at most
     ``tolerance``. This is the "other cost functions" extension of sec. 6.3, applied
     after the walk so that it is symmetric in time. Timing is recomputed from the
     demonstrated speeds.
@@ -208,6 +217,10 @@ def smooth_walk(
     # of the walk) a pose keeps within ``tolerance`` of where the walk put it: sliding
     # along the walk's chords there would cut the corner
     corner = _task_corners(plan, n)
+    # and where the task turns back on itself (a touch point): sliding along the way in
+    # and out there would pull the tip of the touch in
+    backs = turning_back(tool0) if turn_backs is None else np.isin(np.arange(n), turn_backs)
+    corner |= np.convolve(backs, np.ones(3), mode="same") > 0
     new_failures = _NewGridFailures(robot, grid, Q0)
 
     def failing(Q: np.ndarray) -> np.ndarray:
@@ -247,7 +260,8 @@ def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
     curvature of the tool path (SPEC 7) is returned, then smoothed further inside the
     demonstrations' spread (`smooth_across_scales`) and brought back inside it where it
     lies outside (`into_spread`), given their tool paths ``demo_tools`` (the plan's
-    `Plan.followed_demos` index them). Where the smoother one ends outside the demos'
+    `Plan.followed_demos` index them; `smooth_walk` then holds the walk's touches where
+    those demos touch too). Where the smoother one ends outside the demos'
     local spread, the other is taken through the same stages, and the one inside (or
     nearer inside) is returned. A stage whose result has more unsafe poses and segments
     than the walk (`OccupancyGrid.path_safe`) is passed over."""
@@ -265,7 +279,9 @@ def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
     # no smoothing may leave the plan with more unsafe poses and segments than the walk
     # (none, unless the arm started just outside the swept space)
     limit = unsafe(plan)
-    smoothed = [p for p in (follow_consensus(plan, robot, grid), smooth_walk(plan, robot, grid))
+    held = None if demo_tools is None else _task_turn_back_poses(plan, robot, demo_tools)
+    smoothed = [p for p in (follow_consensus(plan, robot, grid),
+                            smooth_walk(plan, robot, grid, turn_backs=held))
                 if unsafe(p) <= limit]
     if demo_tools is None or not smoothed:
         out = min(smoothed, key=mean_k) if smoothed else plan
@@ -291,6 +307,24 @@ def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
     else:
         out = min(tried, key=lambda t: t[0])[1]
     return _split_unsafe_segments(out, robot, grid)
+
+
+def _task_turn_back_poses(plan: Plan, robot: Robot,
+                          demo_tools: Sequence[np.ndarray]) -> np.ndarray | None:
+    """The apexes where the walk turns back on itself (`consensus.turning_back`) and at
+    least `TOUCH_SHARE` of the demos it followed (their tool paths ``demo_tools``) that
+    lie near turn back there too (by more than `SCALE_TURN`): a touch of the task, not a
+    backtrack of one or two demos; None where the demos are not known (a task frame, or
+    a plan that followed none)."""
+    followed = plan.followed_demos()
+    if robot.task_frame is not None or not followed:
+        return None
+    spread = LocalSpread([np.asarray(demo_tools[j], dtype=np.float64) for j in followed])
+    X = np.asarray(robot.tool_positions(plan.configurations), dtype=np.float64)
+    nearest = [tree.query(X) for tree in spread.trees]
+    turning, near = _near_demos_flagged(nearest, spread, _demo_turns(spread, 2))
+    task = (turning >= TOUCH_SHARE * near) & (turning >= 2)
+    return _apexes(X, task & turning_back(X))
 
 
 def _spread_excess(p: Plan, robot: Robot, demo_tools: Sequence[np.ndarray]) -> float:
@@ -630,7 +664,9 @@ def _smooth_pieces(X: np.ndarray, ends: np.ndarray, width: float, backs: np.ndar
                 out[s : e + 1] = back
                 src[e] = back[-1]
                 continue
-        out[s : e + 1] = _smooth_fixed_ends(src[s : e + 1], width)
+        # the tip of a turn-back (a touch point of the task) stays where it is
+        out[s : e + 1] = _smooth_fixed_ends(src[s : e + 1], width,
+                                            exact=bool(np.isin([s, e], backs).any()))
     return out
 
 
@@ -650,13 +686,27 @@ def _turn_within_pieces(X: np.ndarray, ends: np.ndarray, m: int) -> np.ndarray:
     return out
 
 
-def _smooth_fixed_ends(X: np.ndarray, width: float) -> np.ndarray:
+def _smooth_fixed_ends(X: np.ndarray, width: float, exact: bool = False) -> np.ndarray:
     """``X`` (n, d) smoothed by a Gaussian of ``width`` samples, its ends held: the path
-    is mirrored through each end point before filtering."""
+    is mirrored through each end point before filtering. A piece shorter than the
+    Gaussian reaches past its mirrored copies and is drawn in toward its middle, ends
+    too (two corners close together are rounded into one turn); with ``exact``, what
+    lies off the chord between the ends is mirrored through both again and again, so
+    the ends stay however wide the Gaussian and the piece tends to that chord."""
     n = len(X)
-    pad = min(int(4 * width) + 1, n - 1)
-    ext = np.concatenate([2.0 * X[0] - X[pad:0:-1], X, 2.0 * X[-1] - X[-2 : -pad - 2 : -1]])
-    return gaussian_filter1d(ext, width, axis=0, mode="nearest", truncate=4.0)[pad : pad + n]
+    if not exact:
+        pad = min(int(4 * width) + 1, n - 1)
+        ext = np.concatenate([2.0 * X[0] - X[pad:0:-1], X, 2.0 * X[-1] - X[-2 : -pad - 2 : -1]])
+        return gaussian_filter1d(ext, width, axis=0, mode="nearest", truncate=4.0)[pad : pad + n]
+    if n < 3:
+        return X.copy()
+    line = X[0] + np.linspace(0.0, 1.0, n)[:, None] * (X[-1] - X[0])
+    period = np.concatenate([X - line, line[-2:0:-1] - X[-2:0:-1]])  # 2 (n - 1) long
+    reps = int(np.ceil((4.0 * width + 1.0) / len(period))) + 1
+    out = gaussian_filter1d(np.tile(period, (2 * reps + 1, 1)), width, axis=0, mode="wrap",
+                            truncate=4.0)
+    start = reps * len(period)
+    return line + out[start : start + n]
 
 
 def _split_unsafe_segments(plan: Plan, robot: Robot, grid: OccupancyGrid, levels: int = 3) -> Plan:

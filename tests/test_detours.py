@@ -137,3 +137,28 @@ def test_a_demo_drifting_off_where_the_strategies_part_is_asked_about_and_put_ba
     assert _distance_to(model, plan.tool_positions, others).max() < DETOUR_MIN
     nominal = nominal_paths("gap", seed=5, teacher="novice")[own]
     assert plan.tool_path_length <= 1.02 * metrics.path_length(nominal)
+
+
+def test_a_detour_is_put_back_though_the_demos_it_passes_lend_the_walk_neighbours(
+        tmp_path: Path) -> None:
+    """A novice perturbation set (seed 1, written to bags and read back): demo_000, an
+    upper demo, makes a 4 cm detour near the goal. Along it the graph links the walk to
+    points of the other upper demos, 2-4 cm away in the tool space; those demos do not
+    share the detour, so it is still put back: the plan keeps within `DETOUR_MIN` of the
+    other upper demos and is no longer than its noise-free path plus 2 % (it was 5.9 %
+    longer), safe, at the goal."""
+    from pbd_core.scenarios import generate, nominal_paths
+    from pbd_msgs_py.scenario_bags import write_scenario
+
+    scenario = generate("perturbation", seed=1, teacher="novice")
+    dirs = write_scenario(scenario, tmp_path / "perturbation")
+    model = Learner(seed=0).fit([read_demonstration(p) for p in dirs])
+    names = model.demo_names
+    upper = sorted(i for i, n in enumerate(names) if scenario.label_of(n) == "upper")
+    own, others = upper[0], upper[1:]
+    assert names[own] == "demo_000"
+    assert _distance_to(model, model.trajectories[own].tool_positions, others).max() > 0.03
+    plan = _safe_plan_from(model, own)
+    assert _distance_to(model, plan.tool_positions, others).max() < DETOUR_MIN
+    nominal = nominal_paths("perturbation", seed=1, teacher="novice")[own]
+    assert plan.tool_path_length <= 1.02 * metrics.path_length(nominal)

@@ -515,7 +515,8 @@ def test_bumper_plans_go_back_out_of_each_touch_the_way_they_came_in(teacher: st
     round each touch into a turn of tens of 1/m: at least 70 % of the way from the
     demos' mean curvature to the noise-free paths' on both teachers' sets (and of the
     median on the novice's, whose demos wobble between the touches), 0 unsafe poses or
-    segments, every goal reached."""
+    segments, every goal reached, and every touch point reached within 5 mm, as the
+    demos reach it (within 3.6 mm; the plans used to stop 10-12 mm short of one)."""
     from pbd_core.scenarios import nominal_paths
 
     s = learned("bumper") if teacher == "expert" else novice("bumper")
@@ -542,6 +543,7 @@ def test_bumper_plans_go_back_out_of_each_touch_the_way_they_came_in(teacher: st
             off = np.min(np.linalg.norm(way_out[:, None] - way_in[None], axis=2), axis=1)
             retraced += int(off.max() <= 5e-4)
         assert retraced >= 2, (demo, retraced)
+        assert np.all(_touch_misses(X, touch) <= 0.005), (demo, _touch_misses(X, touch))
         plans.append(X)
     assert recovery("mean", plans) >= 0.7
     if teacher == "novice":

@@ -193,7 +193,7 @@ class PlannerContext:
                                     f"{self.n_points} points")
             self.rotations = R
         self._scratch = np.zeros(self.n_points, dtype=bool)
-        self.retrace = retraces(points, offsets, self.d_u)
+        self.retrace = retraces(points, offsets, self.d_u, self.tool_positions)
         # per point, how many points of its demo up to it are not retraced, and the next
         # point at or after it that is not (-1: none): a demo skips its retraces
         keep = ~self.retrace
@@ -253,14 +253,23 @@ RETRACE_AWAY = 3.0
 """How far (in d_u) a demo must have gone from its start, or past its end, for a return
 there to count as going back over itself."""
 
+RETRACE_TOOL_AWAY = 0.01
+"""Least distance (m) the tool goes from the start, or past the end, for a return there to
+count as a restart or an overshoot (`retraces`): a person's false starts and overshoots
+go 1-10 cm, an arm standing at the goal jitters by millimetres."""
 
-def retraces(points: np.ndarray, offsets: np.ndarray, d_u: float) -> np.ndarray:
+
+def retraces(points: np.ndarray, offsets: np.ndarray, d_u: float,
+             tools: np.ndarray | None = None) -> np.ndarray:
     """(P,) bool: points where a demonstration goes back over itself: before it last
     leaves its start (restarts), after it first reaches its end (out past the goal and
     back), and where within `RETRACE_RADIUS` d_u the same demo passes more often the other
     way than this way (a backtrack: forward, back and forward again; each pass a run of
     consecutive points going one way, its direction its mean action). Where it passes as often each
-    way (down to a touch point and up again) nothing is marked."""
+    way (down to a touch point and up again) nothing is marked. With the tool points
+    ``tools`` (P, 3) of joint-space ``points``, a restart or an overshoot is also found by
+    the tool (within `RETRACE_RADIUS` mean tool steps of the start or the end, away by
+    `RETRACE_AWAY` of them and `RETRACE_TOOL_AWAY`)."""
     out = np.zeros(len(points), dtype=bool)
     r = RETRACE_RADIUS * d_u
     for lo, hi in zip(offsets[:-1].tolist(), offsets[1:].tolist(), strict=True):
@@ -270,17 +279,19 @@ def retraces(points: np.ndarray, offsets: np.ndarray, d_u: float) -> np.ndarray:
             continue
         # a demo that comes back to its start (a restart) is followed from where it last
         # leaves it; one that reaches its end and goes on (past the goal and back) up to
-        # where it first reaches it
-        half = n // 2
-        from_start = np.linalg.norm(X[:half] - X[0], axis=1)
-        back = np.flatnonzero(from_start <= r)
-        last = int(back.max())
-        if np.any(from_start[:last] > RETRACE_AWAY * d_u):  # left and came back: restarts
-            out[lo + 1 : lo + last] = True
-        to_end = np.linalg.norm(X[half:] - X[-1], axis=1)
-        first = int(np.flatnonzero(to_end <= r).min())
-        if np.any(to_end[first:] > RETRACE_AWAY * d_u):  # reached the end and went on
-            out[lo + half + first + 1 : hi - 1] = True
+        # where it first reaches it; by the tool as well, where the tool points of
+        # joint-space points are given (a hand may come back holding another posture)
+        T = None if tools is None else tools[lo:hi]
+        step = 0.0 if T is None else float(np.mean(np.linalg.norm(np.diff(T, axis=0), axis=1)))
+        spaces = [(X, r, RETRACE_AWAY * d_u)]
+        if step > 0.0:
+            spaces.append((T, RETRACE_RADIUS * step, max(RETRACE_AWAY * step,
+                                                         RETRACE_TOOL_AWAY)))
+        for D, reach, gone in spaces:
+            for at in (0, n - 1):
+                run = _went_back(D, at, reach, gone)
+                if run is not None:
+                    out[lo + run[0] : lo + run[1]] = True
         act = np.zeros_like(X)
         act[:-1] = X[1:] - X[:-1]
         act[-1] = act[-2]
@@ -308,6 +319,24 @@ def retraces(points: np.ndarray, offsets: np.ndarray, d_u: float) -> np.ndarray:
             out[lo + k] = opposite > same
         _mark_repasses(X, out[lo:hi], r)
     return out
+
+
+def _went_back(D: np.ndarray, at: int, near: float, away: float) -> tuple[int, int] | None:
+    """Where the path ``D`` (n, d) goes back to its start (``at`` 0) or past its end
+    (``at`` n - 1) and returns: the first half's last point within ``near`` of the start
+    when an earlier one lies beyond ``away`` (the points between are a restart), or the
+    second half's first point within ``near`` of the end when a later one lies beyond
+    ``away`` (the points after it go out past the goal and back); None when it does not."""
+    n = len(D)
+    half = n // 2
+    i = np.arange(half) if at == 0 else np.arange(half, n)
+    d = np.linalg.norm(D[i] - D[at], axis=1)
+    hit = np.flatnonzero(d <= near)
+    if at == 0:
+        last = int(hit.max())
+        return (1, last) if np.any(d[:last] > away) else None
+    first = int(hit.min())
+    return (half + first + 1, n - 1) if np.any(d[first:] > away) else None
 
 
 def _mark_repasses(X: np.ndarray, marked: np.ndarray, r: float) -> None:

@@ -538,3 +538,32 @@ def test_loop_scenario_bags_plan_goes_round_the_dowel() -> None:
     assert model.grid.poses_safe(model.robot, p.configurations).all()
     followed = [model.trajectories[k].tool_positions for k in loops]
     assert metrics.fidelity(p.tool_positions, followed) < 0.01
+
+
+def test_an_overshoot_past_the_goal_made_in_another_posture_is_a_retrace() -> None:
+    """A demo whose tool goes 10 cm past its goal and back, the arm coming back in a
+    posture 0.03 rad away from the one it passed the goal in (more than `retraces` looks
+    for in the joint space): with the tool points the way out past the goal and back is
+    marked, and nothing before it; a demo that stands at its goal turning the wrist is
+    not marked."""
+    from pbd_core.planner_context import retraces
+
+    s = np.linspace(0.0, 1.0, 121)
+    tool = np.zeros((121, 3))
+    tool[:, 1] = np.where(s <= 0.75, s / 0.75 * 0.6, 0.6 + 0.1 * np.sin(np.pi * (s - 0.75) / 0.25))
+    joints = np.zeros((121, 7))
+    joints[:, 0] = tool[:, 1] * 2.0
+    joints[:, 5] = np.where(s > 0.75, 0.03, 0.0)  # the wrist turned on the way back
+    d_u = 0.01
+    offsets = np.array([0, 121])
+    assert not retraces(joints, offsets, d_u).any()  # the joint space alone misses it
+    marked = retraces(joints, offsets, d_u, tool)
+    assert marked[95:119].all() and not marked[:90].any()
+
+    stand = np.zeros((60, 7))
+    stand[:40, 0] = np.linspace(0.0, 1.2, 40)
+    stand[40:, 0] = 1.2
+    stand[40:, 6] = np.linspace(0.0, 0.3, 20)  # the wrist turns, the tool stands
+    stand_tool = np.zeros((60, 3))
+    stand_tool[:, 1] = stand[:, 0] / 2.0
+    assert not retraces(stand, np.array([0, 60]), d_u, stand_tool).any()

@@ -564,3 +564,35 @@ def test_plans_are_brought_back_inside_the_demonstrations_spread() -> None:
         np.testing.assert_array_equal(plan.configurations[0], s.model.start_of(demo))
         assert plan.reached_goal, f"{demo}: {plan.stop_reason}"
         assert s.unsafe(plan) == 0 and s.unsafe_segments(plan) == [], demo
+
+
+def test_a_plan_does_not_follow_a_demo_out_past_the_goal(tmp_path: Path) -> None:
+    """A novice splits set (seed 2, written to bags and read back): demo_007 (B1) goes
+    10 cm past the goal and comes back holding the arm in another posture. Its plan stops
+    at the goal with the other B1 demos: no point farther than 2 cm from them (it went
+    the whole 10 cm out and back, 32 % longer than its noise-free path), no longer than
+    that path plus 5 %, safe, at the goal."""
+    from pbd_core.scenarios import generate, nominal_paths
+    from pbd_msgs_py.scenario_bags import write_scenario
+
+    scenario = generate("splits", seed=2, teacher="novice")
+    dirs = write_scenario(scenario, tmp_path / "splits")
+    model = Learner(seed=0).fit([read_demonstration(p) for p in dirs])
+    names = model.demo_names
+    own = names.index("demo_007")
+    b1 = [i for i, n in enumerate(names) if scenario.label_of(n) == "B1" and i != own]
+    branches = {}
+    for q in model.questions:
+        if own in q.bifurcation.partition_a:
+            branches[q.id] = "a"
+        elif own in q.bifurcation.partition_b:
+            branches[q.id] = "b"
+    plan = model.plan(model.trajectories[own].configurations[0], branches=branches)
+    assert plan.reached_goal, plan.stop_reason
+    poses, segments = model.grid.path_safe(model.robot, plan.configurations)
+    assert poses.all() and segments.all()
+    others = np.concatenate([model.trajectories[i].tool_positions for i in b1])
+    far = np.min(np.linalg.norm(plan.tool_positions[:, None] - others[None], axis=2), axis=1)
+    assert far.max() < 0.02
+    nominal = nominal_paths("splits", seed=2, teacher="novice")[own]
+    assert plan.tool_path_length <= 1.05 * metrics.path_length(nominal)

@@ -471,8 +471,20 @@ def into_spread(
     that then fails the occupancy-grid check (the pose, or a segment to its
     neighbours) is held where the round before left it; a pose inside the spread before
     must stay inside, one outside may only come closer. After ``rounds`` the best plan
-    found is kept. For a robot seen from a task frame the plan is returned as it is.
+    found is kept; where it still lies outside, the rounds are taken again from it once
+    (the poses held in the first are free again). For a robot seen from a task frame the
+    plan is returned as it is.
     """
+    out = _into_spread_rounds(plan, robot, grid, demo_tools, stiffness, margin, rounds)
+    if out is not plan and _spread_excess(out, robot, demo_tools) > 0.0:
+        out = _into_spread_rounds(out, robot, grid, demo_tools, stiffness, margin, rounds)
+    return out
+
+
+def _into_spread_rounds(plan: Plan, robot: Robot, grid: OccupancyGrid | None,
+                        demo_tools: Sequence[np.ndarray], stiffness: float, margin: float,
+                        rounds: int) -> Plan:
+    """The rounds of `into_spread` from ``plan``."""
     Q0 = np.asarray(plan.configurations, dtype=np.float64)
     n = len(Q0)
     followed = [np.asarray(demo_tools[j], dtype=np.float64) for j in plan.followed_demos()]

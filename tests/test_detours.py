@@ -17,6 +17,7 @@ from pbd_core.detours import DETOUR_MIN
 from pbd_core.model import Learner, TaskModel
 from pbd_core.plan import Plan
 from pbd_msgs_py.read import iter_demo_dirs, read_demonstration
+from tests.generated import novice_set
 
 BAGS = Path(__file__).resolve().parents[1] / "bags"
 
@@ -113,18 +114,15 @@ def test_a_detour_whose_top_no_other_demo_comes_near_is_put_back(
 
 
 def test_a_demo_drifting_off_where_the_strategies_part_is_asked_about_and_put_back(
-        tmp_path: Path) -> None:
-    """A novice gap set (seed 5, written to bags and read back): demo_000, a near demo,
+        ) -> None:
+    """A novice gap set (seed 5): demo_000, a near demo,
     drifts 7-10 mm off the other near demos from where the two clusters part, so it is
     linked to no demo after the split, and then makes a 4 cm detour. The question still
     asks about it on the near side, and its plan keeps to the other near demos: no
     longer than its noise-free path plus 2 % (it was 6.5 % longer), safe, at the goal."""
-    from pbd_core.scenarios import generate, nominal_paths
-    from pbd_msgs_py.scenario_bags import write_scenario
+    from pbd_core.scenarios import nominal_paths
 
-    scenario = generate("gap", seed=5, teacher="novice")
-    dirs = write_scenario(scenario, tmp_path / "gap")
-    model = Learner(seed=0).fit([read_demonstration(p) for p in dirs])
+    scenario, model = novice_set("gap", 5)
     names = model.demo_names
     near = sorted(i for i, n in enumerate(names) if scenario.label_of(n) == "near")
     far = sorted(i for i, n in enumerate(names) if scenario.label_of(n) == "far")
@@ -140,19 +138,16 @@ def test_a_demo_drifting_off_where_the_strategies_part_is_asked_about_and_put_ba
 
 
 def test_a_detour_is_put_back_though_the_demos_it_passes_lend_the_walk_neighbours(
-        tmp_path: Path) -> None:
-    """A novice perturbation set (seed 1, written to bags and read back): demo_000, an
+        ) -> None:
+    """A novice perturbation set (seed 1): demo_000, an
     upper demo, makes a 4 cm detour near the goal. Along it the graph links the walk to
     points of the other upper demos, 2-4 cm away in the tool space; those demos do not
     share the detour, so it is still put back: the plan keeps within `DETOUR_MIN` of the
     other upper demos and is no longer than its noise-free path plus 2 % (it was 5.9 %
     longer), safe, at the goal."""
-    from pbd_core.scenarios import generate, nominal_paths
-    from pbd_msgs_py.scenario_bags import write_scenario
+    from pbd_core.scenarios import nominal_paths
 
-    scenario = generate("perturbation", seed=1, teacher="novice")
-    dirs = write_scenario(scenario, tmp_path / "perturbation")
-    model = Learner(seed=0).fit([read_demonstration(p) for p in dirs])
+    scenario, model = novice_set("perturbation", 1)
     names = model.demo_names
     upper = sorted(i for i, n in enumerate(names) if scenario.label_of(n) == "upper")
     own, others = upper[0], upper[1:]

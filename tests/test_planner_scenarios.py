@@ -19,6 +19,7 @@ from pbd_core.plan import Plan
 from pbd_core.scenarios import geometry as geo
 from pbd_core.scenarios import library
 from pbd_msgs_py.read import iter_demo_dirs, read_demonstration
+from tests.generated import novice_set
 
 BAGS = Path(__file__).resolve().parents[1] / "bags"
 
@@ -435,19 +436,16 @@ def test_smoothing_keeps_every_segment_a_standing_arm_moved_through() -> None:
 
 
 def test_a_plan_ends_inside_the_spread_where_the_smoother_smoothing_would_leave_it(
-        tmp_path: Path) -> None:
-    """A novice maze set of seed 11 (written to bags and read back): at a corner the walk
+        ) -> None:
+    """A novice maze set of seed 11: at a corner the walk
     from demo_000 cuts, `smooth_walk` (the smoother of the two smoothings) carries a pose
     0.9 mm outside the demos' local spread, too far for `into_spread` to bring back. The
     plan is then made from the other smoothing: every point inside the spread, every
     pose and segment in the occupancy grid, at the goal."""
     from pbd_core.consensus import follow_consensus
-    from pbd_core.scenarios import generate
     from pbd_core.smoothing import into_spread, smooth_across_scales, smooth_walk
-    from pbd_msgs_py.scenario_bags import write_scenario
 
-    dirs = write_scenario(generate("maze", seed=11, teacher="novice"), tmp_path / "maze")
-    model = Learner(seed=0).fit([read_demonstration(p) for p in dirs])
+    _, model = novice_set("maze", 11)
     robot, grid = model.robot, model.grid
     tools = [t.tool_positions for t in model.trajectories]
     walk = model.plan(model.start_of("demo_000"), smooth_result=False)
@@ -566,18 +564,15 @@ def test_plans_are_brought_back_inside_the_demonstrations_spread() -> None:
         assert s.unsafe(plan) == 0 and s.unsafe_segments(plan) == [], demo
 
 
-def test_a_plan_does_not_follow_a_demo_out_past_the_goal(tmp_path: Path) -> None:
-    """A novice splits set (seed 2, written to bags and read back): demo_007 (B1) goes
+def test_a_plan_does_not_follow_a_demo_out_past_the_goal() -> None:
+    """A novice splits set (seed 2): demo_007 (B1) goes
     10 cm past the goal and comes back holding the arm in another posture. Its plan stops
     at the goal with the other B1 demos: no point farther than 2 cm from them (it went
     the whole 10 cm out and back, 32 % longer than its noise-free path), no longer than
     that path plus 5 %, safe, at the goal."""
-    from pbd_core.scenarios import generate, nominal_paths
-    from pbd_msgs_py.scenario_bags import write_scenario
+    from pbd_core.scenarios import nominal_paths
 
-    scenario = generate("splits", seed=2, teacher="novice")
-    dirs = write_scenario(scenario, tmp_path / "splits")
-    model = Learner(seed=0).fit([read_demonstration(p) for p in dirs])
+    scenario, model = novice_set("splits", 2)
     names = model.demo_names
     own = names.index("demo_007")
     b1 = [i for i, n in enumerate(names) if scenario.label_of(n) == "B1" and i != own]
@@ -596,3 +591,20 @@ def test_a_plan_does_not_follow_a_demo_out_past_the_goal(tmp_path: Path) -> None
     assert far.max() < 0.02
     nominal = nominal_paths("splits", seed=2, teacher="novice")[own]
     assert plan.tool_path_length <= 1.05 * metrics.path_length(nominal)
+
+
+def test_a_plan_that_into_spread_leaves_outside_is_brought_inside_from_where_it_got(
+        ) -> None:
+    """A novice maze set (seed 3): the walk from demo_001 passes 1.5 mm outside the
+    demos' local spread, and the rounds of `into_spread` leave it 0.02 mm out, the
+    poses they held (a round whose move fails a check holds those poses for good) still
+    held. Taken again from there, the plan ends inside: every point, every pose and
+    segment in the grid, at the goal."""
+    _, model = novice_set("maze", 3)
+    tools = [t.tool_positions for t in model.trajectories]
+    plan = model.plan(model.start_of("demo_001"))
+    assert plan.reached_goal, plan.stop_reason
+    followed = [tools[j] for j in plan.followed_demos()]
+    assert metrics.spread_excess(plan.tool_positions, followed) <= 0.0
+    poses, segments = model.grid.path_safe(model.robot, plan.configurations)
+    assert poses.all() and segments.all()

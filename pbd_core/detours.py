@@ -145,13 +145,15 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
     if n < 2 * DETOUR_MIN_POSES + 2 or robot.task_frame is not None:
         # (in a task frame the recorded poses are those of the rig where it stood then)
         return []
-    # a walk that follows one demonstration alone has that one's neighbours only: where no
-    # stretch of it does, there is nothing to look for (and the consensus is not built)
+    # a walk that follows one demonstration alone has neighbours along it from that one
+    # only (the graph may link it to others centimetres away): where no stretch of it
+    # does, there is nothing to look for (and the consensus is not built)
+    X = np.asarray(robot.tool_positions(Q), dtype=np.float64)
+    along = _along_walk(ctx, X, history)
     demo = ctx.demo
-    alone = np.array([h.size > 0 and demo[h].min() == demo[h].max() for h in history])
+    alone = np.array([h.size > 0 and demo[h].min() == demo[h].max() for h in along])
     if not any(b - a >= DETOUR_MIN_POSES for a, b in true_runs(alone)):
         return []
-    X = np.asarray(robot.tool_positions(Q), dtype=np.float64)
     agree = consensus_of_all(ctx, usable, X)
     off = np.linalg.norm(X - agree.centre, axis=1)
     known = np.isfinite(off)
@@ -175,9 +177,7 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
         if lo <= floor:
             continue
         lenders = np.zeros(ctx.n_demos)
-        for k in range(a, b):  # the demos whose lent points lie along the walk there
-            h = history[k]
-            h = h[np.linalg.norm(ctx.tool_positions[h] - X[k], axis=1) <= DETOUR_SHARED]
+        for h in along[a:b]:
             lenders[np.unique(ctx.demo[h])] += 1.0
         if np.count_nonzero(lenders >= 0.5 * (b - a)) >= 2:
             continue
@@ -186,6 +186,20 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
         if detour is not None:
             out.append(detour)
     return out
+
+
+def _length(P: np.ndarray) -> float:
+    """Length (m) of the polyline ``P``."""
+    return float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum())
+
+
+def _along_walk(ctx: PlannerContext, X: np.ndarray,
+                history: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Per walk pose, its neighbours (graph points) whose tool points lie within
+    `DETOUR_SHARED` of the walk's tool point ``X[k]``: the demos going the walk's way."""
+    tp = ctx.tool_positions
+    return [h[np.linalg.norm(tp[h] - X[k], axis=1) <= DETOUR_SHARED]
+            for k, h in enumerate(history)]
 
 
 def _off_stretch(off: np.ndarray, a: int, b: int) -> int:
@@ -206,8 +220,9 @@ def _along_agreeing_demo(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid 
     """The walk off the consensus on ``a..b-1`` replaced by the recorded poses of the
     agreeing demonstration nearest the consensus there, switched onto where the walk
     passes within `SWITCH_REACH` of it before ``a`` (not before pose ``floor``) and off
-    after ``b``, at most ``longest`` poses apart, each pose and segment checked; None when
-    no demonstration allows it."""
+    after ``b``, at most ``longest`` poses apart, each pose and segment checked, and no
+    longer than the walk it replaces (a detour is a way around); None when no
+    demonstration allows it."""
     centres = agree.centre[a:b]
     counted = agree.points[a:b]
     order = []
@@ -229,6 +244,9 @@ def _along_agreeing_demo(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid 
         for k_in, i_in, k_out, i_out in _switches(ctx, robot, grid, Q, ids, nn, cand_in,
                                                   cand_out, longest):
             pts = ids[i_in:i_out + 1]
+            if _length(np.vstack([X[k_in], ctx.tool_positions[pts], X[k_out]])) > _length(
+                    X[k_in:k_out + 1]):
+                continue  # no way around: that demo goes another way of its own
             if grid is not None:  # the recorded poses, and every step between them (a
                 # retrace the walk skips leaves two recorded poses next to each other)
                 full = np.concatenate([Q[k_in:k_in + 1], ctx.configurations[pts],

@@ -157,3 +157,24 @@ def test_a_detour_is_put_back_though_the_demos_it_passes_lend_the_walk_neighbour
     assert _distance_to(model, plan.tool_positions, others).max() < DETOUR_MIN
     nominal = nominal_paths("perturbation", seed=1, teacher="novice")[own]
     assert plan.tool_path_length <= 1.02 * metrics.path_length(nominal)
+
+
+def test_a_detour_is_put_back_though_every_step_has_neighbours_from_other_demos() -> None:
+    """A novice loop set (seed 1): demo_003, a bypass demo, makes a 3.5 cm detour before
+    the strategies part, and the graph gives every step of the walk along it neighbours
+    of the loop demos, centimetres away, so the walk never follows demo_003 alone by
+    its neighbours. Counting only the neighbours along the walk, the detour is found and
+    put back: the plan keeps within `DETOUR_MIN` of the other bypass demos and is no
+    longer than its noise-free path plus 2 % (it was 4.1 % longer), safe, at the goal."""
+    from pbd_core.scenarios import nominal_paths
+
+    scenario, model = novice_set("loop", 1)
+    names = model.demo_names
+    bypass = sorted(i for i, n in enumerate(names) if scenario.label_of(n) == "bypass")
+    own = names.index("demo_003")
+    others = [i for i in bypass if i != own]
+    assert _distance_to(model, model.trajectories[own].tool_positions, others).max() > 0.03
+    plan = _safe_plan_from(model, own)
+    assert _distance_to(model, plan.tool_positions, others).max() < DETOUR_MIN
+    nominal = nominal_paths("loop", seed=1, teacher="novice")[own]
+    assert plan.tool_path_length <= 1.02 * metrics.path_length(nominal)

@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 
 from pbd_core.consensus import biweight_centre
 from pbd_core.demonstration import true_runs
+from pbd_core.metrics import path_length
 from pbd_core.occupancy import OccupancyGrid
 from pbd_core.planner_context import PlannerContext
 from pbd_core.protocols import Robot
@@ -170,8 +171,8 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
             lo -= 1
         while hi < n - 1 and not near[hi]:
             hi += 1
-        off = _off_stretch(far | ~known, a, b)
-        if not (near[lo] and near[hi]) or off > DETOUR_MAX_SHARE * n:
+        stretch = _off_stretch(far | ~known, a, b)
+        if not (near[lo] and near[hi]) or stretch > DETOUR_MAX_SHARE * n:
             continue
         floor = out[-1].stop if out else 1
         if lo <= floor:
@@ -181,16 +182,11 @@ def find_detours(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid | None,
             lenders[np.unique(ctx.demo[h])] += 1.0
         if np.count_nonzero(lenders >= 0.5 * (b - a)) >= 2:
             continue
-        longest = int(max(DETOUR_MAX_SHARE * n, (1.0 + 2.0 * DETOUR_LEAD) * off))
+        longest = int(max(DETOUR_MAX_SHARE * n, (1.0 + 2.0 * DETOUR_LEAD) * stretch))
         detour = _along_agreeing_demo(ctx, robot, grid, agree, Q, X, a, b, floor, longest)
         if detour is not None:
             out.append(detour)
     return out
-
-
-def _length(P: np.ndarray) -> float:
-    """Length (m) of the polyline ``P``."""
-    return float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum())
 
 
 def _along_walk(ctx: PlannerContext, X: np.ndarray,
@@ -244,8 +240,8 @@ def _along_agreeing_demo(ctx: PlannerContext, robot: Robot, grid: OccupancyGrid 
         for k_in, i_in, k_out, i_out in _switches(ctx, robot, grid, Q, ids, nn, cand_in,
                                                   cand_out, longest):
             pts = ids[i_in:i_out + 1]
-            if _length(np.vstack([X[k_in], ctx.tool_positions[pts], X[k_out]])) > _length(
-                    X[k_in:k_out + 1]):
+            if path_length(np.vstack([X[k_in], ctx.tool_positions[pts], X[k_out]])) > (
+                    path_length(X[k_in:k_out + 1])):
                 continue  # no way around: that demo goes another way of its own
             if grid is not None:  # the recorded poses, and every step between them (a
                 # retrace the walk skips leaves two recorded poses next to each other)

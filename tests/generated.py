@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import functools
-
 from pbd_core.model import Learner, TaskModel
 from pbd_core.scenarios import Scenario, generate
 
 
-@functools.cache
 def novice_set(name: str, seed: int) -> tuple[Scenario, TaskModel]:
     """The scripted novice's demonstrations of ``name`` with ``seed`` (their inverse
     kinematics solved in two processes) and the model learned from them."""

@@ -54,6 +54,10 @@ STALL_STEPS = 8
 MAX_CORRECTION_STEPS = 2.0
 """Longest SDF correction (sec. 6.3) accepted, in lengths of the step it corrects, where
 there are no recorded poses of the neighbours to measure it against (`_stays_near`)."""
+FALLBACK_SPAN = 4
+"""Points before and after each neighbour on its own demo whose recorded poses
+`_make_safe` tries when none of the neighbours' own poses can be reached
+(`_recorded_along`)."""
 CHECK_BATCH = 32
 """Most walk steps taken before their segments go to the occupancy grid in one call
 (`OccupancyGrid.segment_safe`, the poses of `OccupancyGrid.check_line`). From the first
@@ -472,6 +476,28 @@ def _recorded_fallback(
     return lambda nbrs: ctx.configurations[nbrs]
 
 
+def _recorded_along(
+    ctx: PlannerContext, robot: Robot
+) -> Callable[[np.ndarray], np.ndarray | None]:
+    """The recorded configurations of the neighbours' demos up to `FALLBACK_SPAN` points
+    before and after each neighbour ``nbrs``: where the walk has drifted a few steps off
+    every demo in a thin stretch of the swept space, no straight segment reaches the
+    neighbours' own poses, but one often reaches their demo a little before or after
+    (`_make_safe`, after ``fallback``). None for a robot seen from a task frame, as in
+    `_recorded_fallback`."""
+    if robot.task_frame is not None:
+        return lambda nbrs: None
+    offsets = np.arange(-FALLBACK_SPAN, FALLBACK_SPAN + 1)
+
+    def along(nbrs: np.ndarray) -> np.ndarray:
+        nbrs = np.asarray(nbrs, dtype=np.int64)
+        d = ctx.demo[nbrs]
+        idx = (ctx.index[nbrs][:, None] + offsets[None]).clip(0, ctx.lengths[d][:, None] - 1)
+        return ctx.configurations[np.unique(ctx.first[d][:, None] + idx)]
+
+    return along
+
+
 def _plan(
     ctx: PlannerContext,
     robot: Robot,
@@ -506,6 +532,7 @@ def _plan(
     succ_all = ctx.successor
     rotations = None if joint else ctx.rotations_for(robot)
     recorded_fallback = _recorded_fallback(ctx, robot)
+    recorded_along = _recorded_along(ctx, robot)
 
     points = [p.copy()]
     configs = [q.copy()]
@@ -621,6 +648,7 @@ def _plan(
                     from_safe=prev_safe,
                     # the new neighbours' recorded poses, then the old ones' next poses
                     fallback=recorded_fallback(np.concatenate([new, s[has]])),
+                    along=recorded_along(new),
                 )
                 if q_safe is None:
                     reason = StopReason.UNSAFE
@@ -716,6 +744,7 @@ def _make_safe(
     *,
     from_safe: bool = True,
     fallback: np.ndarray | None = None,
+    along: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, int, bool]:
     """Sec. 6.3: the segment check from the previous pose; Correct with the SDF when unsafe.
 
@@ -727,8 +756,9 @@ def _make_safe(
     a radian, and the walk then finds no neighbour); else the last safe pose of the
     line when it makes progress; else the demonstrated pose of one of the neighbours
     (``fallback``, swept by the demos; none for a robot seen from a task frame,
-    `_recorded_fallback`) reached by a safe segment; else, from a safe ``q_prev`` on
-    the edge of the swept space, ``q_prev`` moved off the edge
+    `_recorded_fallback`) reached by a safe segment; else the same for the poses of
+    their demos a few points before and after them (``along``, `_recorded_along`);
+    else, from a safe ``q_prev`` on the edge of the swept space, ``q_prev`` moved off the edge
     (`NearestSafeVoxelField.centre`, at most a step's length) by a safe segment, so
     the next step starts from inside (a voxel-sized step of the edge otherwise blocks
     every straight line onward); else the correction that strays. Only when ``q_prev``
@@ -763,9 +793,11 @@ def _make_safe(
             return last_safe, 1, True
     elif q_c is not None and bool(grid.poses_safe(robot, q_c[None])[0]):
         return q_c, 1, False
-    if fallback is not None and len(fallback):
-        # the demonstrated poses of the neighbours, closest to q_new first
-        F = np.asarray(fallback, dtype=np.float64)
+    for poses in (fallback, along):
+        if poses is None or not len(poses):
+            continue
+        # the demonstrated poses, closest to q_new first
+        F = np.asarray(poses, dtype=np.float64)
         F = F[np.argsort(np.linalg.norm(F - q_new, axis=1))]
         ok = grid.segment_safe(robot, np.repeat(q_prev[None], len(F), axis=0), F)
         if ok.any():

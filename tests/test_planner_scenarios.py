@@ -19,7 +19,7 @@ from pbd_core.plan import Plan
 from pbd_core.scenarios import geometry as geo
 from pbd_core.scenarios import library
 from pbd_msgs_py.read import iter_demo_dirs, read_demonstration
-from tests.generated import novice_set
+from tests.generated import novice_bags, novice_set
 
 BAGS = Path(__file__).resolve().parents[1] / "bags"
 
@@ -608,3 +608,29 @@ def test_a_plan_that_into_spread_leaves_outside_is_brought_inside_from_where_it_
     assert metrics.spread_excess(plan.tool_positions, followed) <= 0.0
     poses, segments = model.grid.path_safe(model.robot, plan.configurations)
     assert poses.all() and segments.all()
+
+
+def test_a_walk_that_drifts_off_every_demo_in_a_thin_stretch_rejoins_one(
+        tmp_path: Path) -> None:
+    """A novice loop set of seed 5: at the top of the loop the walk drifts 2 d_u off every
+    loop demo in joint space, where the swept space is thin. No straight segment from
+    there reaches the neighbours' own recorded poses (nor their next ones), and moving
+    off the edge of the swept space gains a fraction of a millimetre a step, so the walk
+    used to creep to a halt with no neighbours left. It now rejoins the neighbours'
+    demos a few points before or after them: every loop plan goes round the dowel to
+    the goal, every pose and segment in the grid."""
+    scenario, model = novice_bags("loop", 5, tmp_path)
+    dowel = next(o for o in scenario.to_json()["obstacles"] if o["kind"] == "cylinder")
+    c = np.asarray(dowel["center"][:2])
+    loops = scenario.demos_with("loop")
+    assert len(loops) == 3
+    for demo in loops:
+        side = {q.id: "a" if model.demo_names.index(demo) in q.demos_a else "b"
+                for q in model.questions}
+        plan = model.plan(model.start_of(demo), branches=side)
+        assert plan.reached_goal, f"{demo}: {plan.stop_reason}"
+        poses, segments = model.grid.path_safe(model.robot, plan.configurations)
+        assert poses.all() and segments.all(), demo
+        xy = plan.tool_positions[:, :2] - c
+        winding = np.sum(np.diff(np.unwrap(np.arctan2(xy[:, 1], xy[:, 0]))))
+        assert abs(winding) > 1.5 * np.pi, demo

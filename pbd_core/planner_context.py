@@ -343,7 +343,9 @@ def _mark_repasses(X: np.ndarray, marked: np.ndarray, r: float) -> None:
     """Mark, in place, where a demo ``X`` going forward again after a backtrack (a
     ``marked`` run) passes over the ground it covered before it: up to its point nearest
     where it turned back (within ``r``), so that a walk skipping the backtrack goes on
-    from there instead of stepping back to where the backtrack ended."""
+    from there instead of stepping back to where the backtrack ended. A demo that first
+    goes farther than ``r`` away from there (down to a touch point and back up, after a
+    point marked at the top) is not going over the backtrack's ground again."""
     n = len(X)
     runs = true_runs(marked)
     for a, b in runs:
@@ -356,4 +358,6 @@ def _mark_repasses(X: np.ndarray, marked: np.ndarray, r: float) -> None:
         j = int(close[0])
         while j + 1 < len(d) and d[j + 1] < d[j]:
             j += 1
+        if np.max(d[: j + 1]) > d[0] + r:
+            continue  # it goes away first (down to a touch point and up): not a repass
         marked[b : b + j] = True

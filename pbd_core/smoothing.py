@@ -280,6 +280,10 @@ def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
     # (none, unless the arm started just outside the swept space)
     limit = unsafe(plan)
     held = None if demo_tools is None else _task_turn_back_poses(plan, robot, demo_tools)
+    if held is not None:
+        deeper = reach_touches(plan, robot, grid, demo_tools, held)
+        if unsafe(deeper) <= limit:
+            plan = deeper
     smoothed = [p for p in (follow_consensus(plan, robot, grid),
                             smooth_walk(plan, robot, grid, turn_backs=held))
                 if unsafe(p) <= limit]
@@ -325,6 +329,73 @@ def _task_turn_back_poses(plan: Plan, robot: Robot,
     turning, near = _near_demos_flagged(nearest, spread, _demo_turns(spread, 2))
     task = (turning >= TOUCH_SHARE * near) & (turning >= 2)
     return _apexes(X, task & turning_back(X))
+
+
+TOUCH_REACH = 2.0
+"""Radius (walk steps) around an apex of the walk at a touch of the task within which
+`reach_touches` looks for the deepest point of each demonstration: the walk steps about
+one d_u, so a demo's own apex lies within a step or two of the walk's."""
+TOUCH_MIN_DEPTH = 0.0005
+"""Least depth (m) by which the demos' apex lies beyond the walk's for `reach_touches` to
+move the walk's apex there."""
+
+
+def reach_touches(plan: Plan, robot: Robot, grid: OccupancyGrid | None,
+                  demo_tools: Sequence[np.ndarray], apexes: np.ndarray | None) -> Plan:
+    """The walk's apex at each touch of the task (``apexes``: `_task_turn_back_poses`)
+    moved to where the demonstrations it followed turn back.
+
+    Alg 6.1 steps about d_u at a time, so where the demos go down to a point and back up
+    the walk turns back wherever its step falls: up to half a step short of the point
+    every demo touches, or more where its neighbours are in different phases of the
+    touch (some still going down, some coming back up), whose actions cancel. Here each
+    followed demo's apex is its point deepest along the walk's way in within
+    `TOUCH_REACH` steps; where at least `TOUCH_SHARE` of the demos it followed (and two)
+    have one, and every one of them lies more than `TOUCH_MIN_DEPTH` deeper than the
+    walk's apex (the walk turned back before any demo did), the apex pose is lifted to
+    their mean (`lift_to_tool_path`, tool orientation held). It is kept
+    only where the pose and its segments to the poses either side pass the occupancy-grid
+    check (sec. 6.3). The smoothings after it take the plan back out of each apex the way
+    it came in (`follow_consensus`, `smooth_across_scales`)."""
+    followed = plan.followed_demos()
+    Q = np.asarray(plan.configurations, dtype=np.float64)
+    n = len(Q)
+    if apexes is None or len(apexes) == 0 or not followed or n < 5:
+        return plan
+    X = np.asarray(robot.tool_positions(Q), dtype=np.float64)
+    step = float(np.median(np.linalg.norm(np.diff(X, axis=0), axis=1)))
+    reach = TOUCH_REACH * step
+    paths = [np.asarray(demo_tools[j], dtype=np.float64) for j in followed]
+    trees = [cKDTree(T) for T in paths]
+    lower = np.asarray(robot.lower, dtype=np.float64)
+    upper = np.asarray(robot.upper, dtype=np.float64)
+    out = Q.copy()
+    for k in np.asarray(apexes, dtype=np.int64).tolist():
+        if k < 2 or k > n - 3:
+            continue
+        way_in = X[k] - 0.5 * (X[k - 2] + X[k + 2])
+        depth_dir = way_in / max(float(np.linalg.norm(way_in)), 1e-12)
+        tips = []
+        for T, tree in zip(paths, trees, strict=True):
+            near = tree.query_ball_point(X[k], reach)
+            if near:
+                depth = (T[near] - X[k]) @ depth_dir
+                tips.append(T[near[int(np.argmax(depth))]])
+        if len(tips) < max(2, TOUCH_SHARE * len(paths)):
+            continue
+        # only where the walk turns back before every one of them does
+        if float(np.min((np.asarray(tips) - X[k]) @ depth_dir)) <= TOUCH_MIN_DEPTH:
+            continue
+        target = np.mean(tips, axis=0)
+        q = lift_to_tool_path(robot, out[k : k + 1], tool_move_steps(robot, out[k : k + 1]),
+                              target[None], lower, upper, iters=3)
+        if grid is not None and not (
+                grid.poses_safe(robot, q).all()
+                and grid.segment_safe(robot, np.stack([out[k - 1], q[0]]),
+                                      np.stack([q[0], out[k + 1]])).all()):
+            continue
+        out[k] = q[0]
+    return plan if np.array_equal(out, Q) else plan.retimed(robot, out)
 
 
 def _spread_excess(p: Plan, robot: Robot, demo_tools: Sequence[np.ndarray]) -> float:
@@ -412,6 +483,8 @@ def smooth_across_scales(
         backs = _task_turn_backs(X_in, nearest, spread, turns_over(2))
         corner = _apexes(X_in, _demos_corner(nearest, spread, demo_corners))
         ends = np.union1d(np.union1d(backs, corner), [0, n - 1])
+        # a touch goes back out the way it came in: past the corner before it again
+        ends = np.union1d(ends, _mirrored_corners(ends, backs, n))
         paths = np.stack([X_in] + [_smooth_pieces(X_in, ends, w, backs, spread.reach)
                                  for w in scales])
         width = np.zeros(n)  # index into ``paths``
@@ -652,6 +725,21 @@ def _task_turn_backs(X: np.ndarray, nearest: Sequence[tuple[np.ndarray, np.ndarr
     out and back, that the task makes, not one demo's backtrack."""
     task = ~_demos_turn_within(nearest, spread, 2, turns=turns)
     return _apexes(X, task & (_turn_cos(X, 2) < math.cos(math.radians(TURN_BACK_DEG))))
+
+
+def _mirrored_corners(ends: np.ndarray, backs: np.ndarray, n: int) -> np.ndarray:
+    """For each turn-back ``b`` of ``backs`` with an end ``c`` of ``ends`` before it and
+    none as near after it, the pose ``2 b - c`` (within the plan's ``n`` poses): where the
+    way out of a touch passes the corner the way in turned at."""
+    out = []
+    for b in np.asarray(backs, dtype=np.int64).tolist():
+        before, after = ends[ends < b], ends[ends > b]
+        if before.size == 0:
+            continue
+        m = 2 * b - int(before[-1])
+        if m < n - 1 and (after.size == 0 or after[0] > m):
+            out.append(m)
+    return np.asarray(out, dtype=np.int64)
 
 
 def _smooth_pieces(X: np.ndarray, ends: np.ndarray, width: float, backs: np.ndarray,

@@ -540,6 +540,40 @@ def test_loop_scenario_bags_plan_goes_round_the_dowel() -> None:
     assert metrics.fidelity(p.tool_positions, followed) < 0.01
 
 
+def test_going_forward_again_after_a_backtrack_is_skipped_but_a_touch_after_one_is_not(
+) -> None:
+    """After a backtrack (a marked run) the demo's way forward again over the ground it
+    backed over is marked too, up to where it turned back. After points marked at the top
+    of a touch, the way down to the touch point and back up is not: it goes away from
+    there first, so it is the task, not ground covered again."""
+    from pbd_core.planner_context import _mark_repasses
+
+    r = 0.015
+    # along x to 0.10, back to 0.06, forward again to 0.20 (steps of 0.01)
+    x = np.concatenate([np.arange(0.0, 0.10, 0.01), np.arange(0.10, 0.06, -0.01),
+                        np.arange(0.06, 0.205, 0.01)])
+    X = np.zeros((len(x), 7))
+    X[:, 0] = x
+    marked = np.zeros(len(x), dtype=bool)
+    marked[10:14] = True  # the backtrack 0.10 -> 0.07
+    _mark_repasses(X, marked, r)
+    assert marked[10:17].all() and not marked[:10].any()
+    assert not marked[np.flatnonzero(x > 0.105)].any()
+
+    # along x to 0.10, down 0.05 to a touch point and back up, then on along x
+    down = np.arange(0.0, 0.055, 0.01)
+    path = np.concatenate([np.c_[np.arange(0.0, 0.10, 0.01), np.zeros(10)],
+                           np.c_[np.full(len(down), 0.10), -down],
+                           np.c_[np.full(len(down) - 1, 0.10), -down[::-1][1:]],
+                           np.c_[np.arange(0.11, 0.20, 0.01), np.zeros(9)]])
+    T = np.zeros((len(path), 7))
+    T[:, :2] = path
+    marked = np.zeros(len(T), dtype=bool)
+    marked[10:12] = True  # two points at the top of the touch looked like a backtrack
+    _mark_repasses(T, marked, r)
+    assert np.flatnonzero(marked).tolist() == [10, 11]
+
+
 def test_an_overshoot_past_the_goal_made_in_another_posture_is_a_retrace() -> None:
     """A demo whose tool goes 10 cm past its goal and back, the arm coming back in a
     posture 0.03 rad away from the one it passed the goal in (more than `retraces` looks

@@ -513,8 +513,10 @@ def test_bumper_plans_go_back_out_of_each_touch_the_way_they_came_in(teacher: st
     round each touch into a turn of tens of 1/m: at least 70 % of the way from the
     demos' mean curvature to the noise-free paths' on both teachers' sets (and of the
     median on the novice's, whose demos wobble between the touches), 0 unsafe poses or
-    segments, every goal reached, and every touch point reached within 5 mm, as the
-    demos reach it (within 3.6 mm; the plans used to stop 10-12 mm short of one)."""
+    segments, every goal reached, and every touch point reached within 4 mm, as the
+    demos reach it (within 3.6 mm; the plans used to stop 10-12 mm short of one, and the
+    walk turns back up to 7 mm short where its neighbours are in different phases of a
+    touch: `smoothing.reach_touches` takes its apex on to where the demos turn back)."""
     from pbd_core.scenarios import nominal_paths
 
     s = learned("bumper") if teacher == "expert" else novice("bumper")
@@ -541,7 +543,7 @@ def test_bumper_plans_go_back_out_of_each_touch_the_way_they_came_in(teacher: st
             off = np.min(np.linalg.norm(way_out[:, None] - way_in[None], axis=2), axis=1)
             retraced += int(off.max() <= 5e-4)
         assert retraced >= 2, (demo, retraced)
-        assert np.all(_touch_misses(X, touch) <= 0.005), (demo, _touch_misses(X, touch))
+        assert np.all(_touch_misses(X, touch) <= 0.004), (demo, _touch_misses(X, touch))
         plans.append(X)
     assert recovery("mean", plans) >= 0.7
     if teacher == "novice":
@@ -634,3 +636,23 @@ def test_a_walk_that_drifts_off_every_demo_in_a_thin_stretch_rejoins_one(
         xy = plan.tool_positions[:, :2] - c
         winding = np.sum(np.diff(np.unwrap(np.arctan2(xy[:, 1], xy[:, 0]))))
         assert abs(winding) > 1.5 * np.pi, demo
+
+
+def test_every_plan_touches_every_point_the_demos_touch(tmp_path: Path) -> None:
+    """A novice bumper set of seed 6, as read back from its bags: every demo comes within
+    3.4 mm of each touch point. One point at the top of demo_000's third touch looked
+    like the start of a backtrack, and the whole way down and back up after it was taken
+    for going forward again over ground already covered (`retraces`), so every plan
+    skipped that touch: 53 mm short of it, 12 % shorter than the task. Now every plan
+    comes within 5 mm of every touch point, safe, at the goal."""
+    scenario, model = novice_bags("bumper", 6, tmp_path)
+    touch = np.asarray(scenario.to_json()["extra"]["touch_points"])
+    demos = [model.robot.tool_positions(t.configurations) for t in model.trajectories]
+    assert max(_touch_misses(D, touch).max() for D in demos) < 0.0035
+    for demo in model.demo_names:
+        plan = model.plan(model.start_of(demo))
+        assert plan.reached_goal, f"{demo}: {plan.stop_reason}"
+        poses, segments = model.grid.path_safe(model.robot, plan.configurations)
+        assert poses.all() and segments.all(), demo
+        assert np.all(_touch_misses(plan.tool_positions, touch) <= 0.005), (
+            demo, _touch_misses(plan.tool_positions, touch))

@@ -9,6 +9,7 @@ demonstrations of the chosen branch and the occupancy grid.
 from __future__ import annotations
 
 import json
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
@@ -107,7 +108,8 @@ def test_novice_questions_are_the_ground_truth_splits(learned, name: str) -> Non
     demos of its strategies."""
     model, labels, splits = learned(name, "joint", "novice")
     found = [branch_labels(q, model, labels) for q in model.questions]
-    assert sorted(found, key=str) == sorted((truth(s) for s in splits), key=str)
+    # as multisets: equal frozensets may print in different orders (string hashing)
+    assert Counter(found) == Counter(truth(s) for s in splits)
     for q in model.questions:
         assert_pure(q, model, labels)
 

@@ -251,6 +251,14 @@ def smooth_walk(
     return plan.retimed(robot, Q)
 
 
+FINISH_BOTH_WITHIN = 0.05
+"""Share by which the mean curvatures of `follow_consensus` and `smooth_walk` may differ
+for `smooth` to take both through `smooth_across_scales` and `into_spread`: closer than
+this, the smoother of the two before those stages is as often the rougher after them
+(on the novice bumper set 16.31 against 16.65 1/m before, 11.56 against about 10.2
+after)."""
+
+
 def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
            demo_tools: Sequence[np.ndarray] | None = None) -> Plan:
     """The smoother of two safe smoothings of a finished walk: `follow_consensus` (toward
@@ -263,8 +271,10 @@ def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
     `Plan.followed_demos` index them; `smooth_walk` then holds the walk's touches where
     those demos touch too). Where the smoother one ends outside the demos'
     local spread, the other is taken through the same stages, and the one inside (or
-    nearer inside) is returned. A stage whose result has more unsafe poses and segments
-    than the walk (`OccupancyGrid.path_safe`) is passed over."""
+    nearer inside) is returned; where the two are within `FINISH_BOTH_WITHIN` of each
+    other in mean curvature, both are, and the smoother of those inside (or the nearer
+    inside) is returned. A stage whose result has more unsafe poses and segments than the
+    walk (`OccupancyGrid.path_safe`) is passed over."""
     from pbd_core.metrics import curvature_stats
 
     def mean_k(p: Plan) -> float:
@@ -301,8 +311,15 @@ def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
     # the smoother first; the other where the smoother one ends outside the demos' local
     # spread (`smooth_walk` is held to the walk's path, not to the demos: at a corner the
     # walk cut it can carry a pose out the way the walk went, too far for `into_spread`)
+    ranked = sorted(smoothed, key=mean_k)
+    if len(ranked) == 2 and mean_k(ranked[1]) <= (1.0 + FINISH_BOTH_WITHIN) * mean_k(ranked[0]):
+        # too close to tell before the stages that follow: both go through them, and the
+        # one inside the spread (or nearer inside) with the lower mean curvature is kept
+        done = [finished(p) for p in ranked]
+        scored = [(max(_spread_excess(o, robot, demo_tools), 0.0), mean_k(o), o) for o in done]
+        return _split_unsafe_segments(min(scored, key=lambda t: t[:2])[2], robot, grid)
     tried: list[tuple[float, Plan]] = []
-    for p in sorted(smoothed, key=mean_k):
+    for p in ranked:
         out = finished(p)
         excess = _spread_excess(out, robot, demo_tools)
         if excess <= 0.0:

@@ -14,8 +14,9 @@ per model, so each plan step is a handful of small numpy operations.
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -648,7 +649,7 @@ def _plan(
                     from_safe=prev_safe,
                     # the new neighbours' recorded poses, then the old ones' next poses
                     fallback=recorded_fallback(np.concatenate([new, s[has]])),
-                    along=recorded_along(new),
+                    along=functools.partial(recorded_along, new),
                 )
                 if q_safe is None:
                     reason = StopReason.UNSAFE
@@ -744,7 +745,7 @@ def _make_safe(
     *,
     from_safe: bool = True,
     fallback: np.ndarray | None = None,
-    along: np.ndarray | None = None,
+    along: Callable[[], np.ndarray | None] | None = None,
 ) -> tuple[np.ndarray | None, int, bool]:
     """Sec. 6.3: the segment check from the previous pose; Correct with the SDF when unsafe.
 
@@ -757,7 +758,8 @@ def _make_safe(
     line when it makes progress; else the demonstrated pose of one of the neighbours
     (``fallback``, swept by the demos; none for a robot seen from a task frame,
     `_recorded_fallback`) reached by a safe segment; else the same for the poses of
-    their demos a few points before and after them (``along``, `_recorded_along`);
+    their demos a few points before and after them (``along()``, `_recorded_along`, only
+    made when it is needed);
     else, from a safe ``q_prev`` on the edge of the swept space, ``q_prev`` moved off the edge
     (`NearestSafeVoxelField.centre`, at most a step's length) by a safe segment, so
     the next step starts from inside (a voxel-sized step of the edge otherwise blocks
@@ -793,7 +795,12 @@ def _make_safe(
             return last_safe, 1, True
     elif q_c is not None and bool(grid.poses_safe(robot, q_c[None])[0]):
         return q_c, 1, False
-    for poses in (fallback, along):
+    def recorded() -> Iterator[np.ndarray | None]:
+        yield fallback
+        if along is not None:
+            yield along()
+
+    for poses in recorded():
         if poses is None or not len(poses):
             continue
         # the demonstrated poses, closest to q_new first

@@ -310,24 +310,19 @@ def smooth(plan: Plan, robot: Robot, grid: OccupancyGrid,
 
     # the smoother first; the other where the smoother one ends outside the demos' local
     # spread (`smooth_walk` is held to the walk's path, not to the demos: at a corner the
-    # walk cut it can carry a pose out the way the walk went, too far for `into_spread`)
-    ranked = sorted(smoothed, key=mean_k)
-    if len(ranked) == 2 and mean_k(ranked[1]) <= (1.0 + FINISH_BOTH_WITHIN) * mean_k(ranked[0]):
-        # too close to tell before the stages that follow: both go through them, and the
-        # one inside the spread (or nearer inside) with the lower mean curvature is kept
-        done = [finished(p) for p in ranked]
-        scored = [(max(_spread_excess(o, robot, demo_tools), 0.0), mean_k(o), o) for o in done]
-        return _split_unsafe_segments(min(scored, key=lambda t: t[:2])[2], robot, grid)
-    tried: list[tuple[float, Plan]] = []
-    for p in ranked:
+    # walk cut it can carry a pose out the way the walk went, too far for `into_spread`),
+    # or where the two are too close to tell before the stages that follow; of those
+    # finished, the one inside the spread (or nearest inside), then the smoother
+    ranked = sorted((mean_k(p), i, p) for i, p in enumerate(smoothed))
+    close = len(ranked) == 2 and ranked[1][0] <= (1.0 + FINISH_BOTH_WITHIN) * ranked[0][0]
+    tried: list[tuple[float, float, Plan]] = []
+    for _, _, p in ranked:
         out = finished(p)
-        excess = _spread_excess(out, robot, demo_tools)
-        if excess <= 0.0:
+        excess = max(_spread_excess(out, robot, demo_tools), 0.0)
+        tried.append((excess, mean_k(out), out))
+        if excess <= 0.0 and not close:
             break
-        tried.append((excess, out))
-    else:
-        out = min(tried, key=lambda t: t[0])[1]
-    return _split_unsafe_segments(out, robot, grid)
+    return _split_unsafe_segments(min(tried, key=lambda t: t[:2])[2], robot, grid)
 
 
 def _task_turn_back_poses(plan: Plan, robot: Robot,

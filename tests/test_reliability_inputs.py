@@ -260,9 +260,13 @@ def test_bag_loading_correct_or_pbd_error(
     if select:
         assert demo.joint_names == WAM
     by_stamp: dict[float, list[dict[str, float]]] = {}
+    # a bag whose usable header stamps are all zero is timed by the receive times
+    unstamped = all(rows[k][2] == 0 and rows[k][3] == 0 for k in truth)
     for k, (_names, _q, sec, nsec) in enumerate(rows):
         if k in truth:
-            by_stamp.setdefault(sec + nsec * 1e-9, []).append(truth[k])
+            t = (receive[k] // 1_000_000_000 + (receive[k] % 1_000_000_000) * 1e-9
+                 if unstamped else sec + nsec * 1e-9)
+            by_stamp.setdefault(t, []).append(truth[k])
     for t, q in zip(demo.stamps, demo.positions, strict=True):
         candidates = [[c.get(nm, math.nan) for nm in demo.joint_names]
                       for c in by_stamp.get(float(t), [])]

@@ -481,3 +481,16 @@ def test_novice_demos_are_as_imperfect_as_the_facts_say(name: str) -> None:
         assert overshoots >= max(1, round(len(names) * novice.END_OVERSHOOT_SHARE))
     turns = sum(e["kind"] == "turn_overshoot" for v in gt["imperfections"].values() for e in v)
     assert (turns > 0) == (name in ("maze", "bumper"))
+
+
+@pytest.mark.slow
+def test_a_novice_artist_whose_corrections_run_short_still_reaches_the_spread() -> None:
+    """Seed 8's artist: every demo overshooting the goal lifts the short ones as much as
+    the long ones, so the set came 0.5 points short of Table 6.3's 30 % and `pbd
+    scenario` refused it; the longest demos now restart more, and the set reaches the
+    table's spread."""
+    sc = generate("artist", seed=8, teacher="novice", workers=2)
+    lengths = np.array([_length(sc.tool_paths[d.name]) for d in sc.demos])
+    ((_, spread),) = novice._groups("artist", sc.labels)
+    assert np.std(lengths) / np.mean(lengths) >= spread, lengths
+    assert any(e["kind"] == "false_start" for v in sc.imperfections.values() for e in v)

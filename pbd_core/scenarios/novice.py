@@ -54,7 +54,9 @@ seed, independent of the expert's):
   part). The artist's 30 %, the spread of 18 teachers' demonstrations pooled, asks this
   of a set of six: two demos nearly twice as long as the task, made of three restarts
   and several backtracks each. Where the strategies part or join almost everywhere
-  (the two-dowel boards), a demo's correction may be a restart alone.
+  (the two-dowel boards), a demo's correction may be a restart alone, and where even
+  every demo overshooting the goal (below) leaves the set short of its spread, the
+  longest demos restart more (up to `MAX_RESTARTS_SHORT`).
 * **One demo in five ends 10 cm from the others.** Our goals are fixed (the artist's
   5 mm circle, the end of a line, the bumper's home); a demo ending 10 cm away would not
   demonstrate the task. A real teacher who ends 10 cm off a fixed goal has overshot it:
@@ -127,6 +129,11 @@ DETOUR_SPAN_M = (0.06, 0.15)
 BACKTRACK_M = (0.01, 0.05)
 MAX_BACKTRACKS = 8
 MAX_RESTARTS = 3
+MAX_RESTARTS_SHORT = 6
+SHORT_STRETCH = 0.05
+"""Restarts a demo may take, and how much its target length grows with each one past
+`MAX_RESTARTS`, when its group's spread is still short with every demo of it overshooting
+the goal (the two-dowel boards leave backtracks and restarts little room)."""
 END_OVERSHOOT_M = 0.10
 END_OVERSHOOT_SHARE = 1 / 5
 STANDSTILL_S = (1.3, 6.5)
@@ -398,11 +405,12 @@ def _targets(lengths: np.ndarray, groups: list[tuple[list[int], float]],
 
 def _retraces(excess: float, L: float, rng: np.random.Generator,
               stops: Sequence[tuple[float, float]],
-              zones: Sequence[tuple[float, float]]) -> tuple[list[tuple[float, float]],
-                                                             tuple[float, int] | None]:
+              zones: Sequence[tuple[float, float]],
+              max_restarts: int = MAX_RESTARTS) -> tuple[list[tuple[float, float]],
+                                                         tuple[float, int] | None]:
     """Backtracks ``(arc length, distance)`` and restarts ``(distance, count)`` adding
     ``excess`` m, the backtracks clear of the touch points and the splits, the restarts
-    turning back before the strategies first part."""
+    (at most ``max_restarts``) turning back before the strategies first part."""
     half = max(excess, 0.0) / 2.0
     if 0.0 < half < BACKTRACK_M[0]:
         half = BACKTRACK_M[0]  # the smallest correction; the spread only grows
@@ -423,7 +431,7 @@ def _retraces(excess: float, L: float, rng: np.random.Generator,
     reach = min([0.5 * L] + [z0 - 0.02 for z0, _ in zones])
     if rest < BACKTRACK_M[0] or reach < BACKTRACK_M[0]:
         return sorted(backs), None
-    count = min(MAX_RESTARTS, math.ceil(rest / reach))
+    count = min(int(max_restarts), math.ceil(rest / reach))
     return sorted(backs), (min(rest / count, reach), count)
 
 
@@ -467,10 +475,11 @@ def adapt(name: str, layout: Layout, seed: int, index: int) -> Layout:
                 if overshoot.sum() < k:
                     add_overshoot(idx)
     plans: dict[int, tuple[list[tuple[float, float]], float | None]] = {}
+    restarts = np.full(n, MAX_RESTARTS)
 
     def realise(i: int) -> float:
         excess = float(target[i] - lengths_[i] - (2 * END_OVERSHOOT_M if overshoot[i] else 0.0))
-        plans[i] = _retraces(excess, lengths[i], rng, gs[i].stops, zones[i])
+        plans[i] = _retraces(excess, lengths[i], rng, gs[i].stops, zones[i], int(restarts[i]))
         backs, restart = plans[i]
         restarted = 0.0 if restart is None else restart[0] * restart[1]
         return float(lengths_[i] + 2 * sum(b for _, b in backs) + 2 * restarted
@@ -478,12 +487,19 @@ def adapt(name: str, layout: Layout, seed: int, index: int) -> Layout:
 
     realised = np.array([realise(i) for i in range(n)])
     # where the room for corrections along the path is too short for the group's
-    # spread (the two-dowel boards part and join almost everywhere), more demos overshoot
+    # spread (the two-dowel boards part and join almost everywhere), more demos overshoot;
+    # when all of them do (the short ones then come out longer), the longest target that
+    # can still grow grows by `SHORT_STRETCH` with one restart more
     for idx, spread in groups:
         while len(idx) > 1 and np.std(realised[idx]) / np.mean(realised[idx]) < spread:
             if not add_overshoot(idx):
-                raise ScenarioError(f"{name}: the novice's length spread {spread:.1%} does not "
-                                    "fit the room the task leaves")
+                free = [i for i in idx if restarts[i] < MAX_RESTARTS_SHORT]
+                if not free:
+                    raise ScenarioError(f"{name}: the novice's length spread {spread:.1%} "
+                                        "does not fit the room the task leaves")
+                i = max(free, key=lambda j: target[j])
+                target[i] *= 1.0 + SHORT_STRETCH
+                restarts[i] += 1
             for i in idx:
                 realised[i] = realise(i)
     out: list[Gesture] = []

@@ -45,6 +45,9 @@ BLEND = 0.5
 """Alg 6.2 blend between the extended point and the local reward maximum."""
 PHASE_WINDOW = 0.15
 """Largest difference in normalised demo progress allowed for metric-only neighbours."""
+FAR_WIDEN = (1.5, 2.0, 3.0)
+"""Multiples of the widened radius searched for metric neighbours when none lies within
+it (`_Walker._farther`)."""
 START_BEGINNING = 5
 """Points at the start of each demo searched for the initial neighbours."""
 LOOKAHEAD = 10
@@ -321,27 +324,45 @@ class _Walker:
         finally:
             for t in touched:
                 visited[t] = False
-        near = np.asarray(ctx.tree.query_ball_point(p_plus, ctx.widen_radius), dtype=np.int64)
-        if near.size:
-            near = self._valid(near)
-            near = near[np.abs(ctx.phase[near] - self.phase) <= PHASE_WINDOW]
-            dn = np.linalg.norm(pts[near] - p_plus, axis=1)
-            chosen = self._fill(chosen, near[closest_per_demo(near, dn, ctx.demo[near])])
+        chosen = self._fill(chosen, self._metric_near(p_plus, ctx.widen_radius))
+        if chosen.size == 0:
+            chosen = self._farther(p_plus)
         return chosen
 
     def replace(self, p: np.ndarray) -> np.ndarray:
         """The closest allowed points of each demo near ``p`` (at least three), used when
         every current neighbour heads into a forbidden branch (sec. 6.4)."""
+        order = self._metric_near(p, self.ctx.widen_radius)
+        if order.size == 0:
+            order = self._farther(p)
+        return order[: max(self.min_n, 1)]
+
+    def _metric_near(self, p: np.ndarray, radius: float) -> np.ndarray:
+        """The closest valid point of each demo within ``radius`` of ``p`` and within
+        `PHASE_WINDOW` of the walk's progress, closest first (metric neighbours only)."""
         ctx = self.ctx
-        near = np.asarray(ctx.tree.query_ball_point(p, ctx.widen_radius), dtype=np.int64)
+        near = np.asarray(ctx.tree.query_ball_point(p, radius), dtype=np.int64)
         near = self._valid(near) if near.size else near
         if near.size:
             near = near[np.abs(ctx.phase[near] - self.phase) <= PHASE_WINDOW]
         if near.size == 0:
             return near
         dn = np.linalg.norm(ctx.points[near] - p, axis=1)
-        order = near[closest_per_demo(near, dn, ctx.demo[near])]
-        return order[: max(self.min_n, 1)]
+        return near[closest_per_demo(near, dn, ctx.demo[near])]
+
+    def _farther(self, p: np.ndarray) -> np.ndarray:
+        """`_metric_near` at the multiples `FAR_WIDEN` of the widened radius, the first
+        that finds any (at most ``min_n``): the last resort before the walk stops for
+        want of neighbours. Before a split the walk may have followed the other branch's
+        demos, which are no neighbours past it, to where the chosen branch's demos lie a
+        little beyond the radius (sec. 6.4); the neighbours only steer, every step is
+        still checked against the grid."""
+        near = np.empty(0, dtype=np.int64)
+        for factor in FAR_WIDEN:
+            near = self._metric_near(p, factor * self.ctx.widen_radius)
+            if near.size:
+                break
+        return near[: self.min_n]
 
     def _fill(self, chosen: np.ndarray, ranked: np.ndarray) -> np.ndarray:
         """Append ``ranked`` candidates of demos not yet chosen until ``min_n`` are held."""

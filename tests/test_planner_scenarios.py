@@ -638,6 +638,27 @@ def test_a_walk_that_drifts_off_every_demo_in_a_thin_stretch_rejoins_one(
         assert abs(winding) > 1.5 * np.pi, demo
 
 
+def test_a_walk_led_by_the_other_branch_up_to_a_split_finds_its_own(tmp_path: Path) -> None:
+    """A novice splits set of seed 1, as read back from its bags: before the B1|B2 split
+    the walk from demo_008 (B1) followed B2 demos, which are no neighbours past it, and
+    there every B1 demo lay just beyond the widened neighbour radius (5.13 d_u against
+    5.11), so the walk stopped with no neighbours 39 steps in. It now looks farther for
+    the chosen branch's demos: every plan reaches the goal, passes both dowels on its
+    strategy's side, every pose and segment in the grid."""
+    scenario, model = novice_bags("splits", 1, tmp_path)
+    d1, d2 = (o["center"] for o in scenario.to_json()["obstacles"])
+    for i, demo in enumerate(model.demo_names):
+        side = {q.id: "a" if i in q.demos_a else "b" for q in model.questions}
+        plan = model.plan(model.start_of(demo), branches=side)
+        assert plan.reached_goal, f"{demo}: {plan.stop_reason}"
+        poses, segments = model.grid.path_safe(model.robot, plan.configurations)
+        assert poses.all() and segments.all(), demo
+        lab = scenario.labels[i]
+        P = plan.tool_positions
+        assert (geo.side_of_point(P, d1) < 0) == (lab[0] == "A"), demo
+        assert (geo.side_of_point(P, d2) < 0) == (lab[1] == "1"), demo
+
+
 def test_every_plan_touches_every_point_the_demos_touch(tmp_path: Path) -> None:
     """A novice bumper set of seed 6, as read back from its bags: every demo comes within
     3.4 mm of each touch point. One point at the top of demo_000's third touch looked

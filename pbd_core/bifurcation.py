@@ -791,9 +791,10 @@ def _with_strays(b: Bifurcation, lay: _Layout, points: np.ndarray, delta2: int) 
     strategies part is linked to demos of both sides over the ``delta2`` points before
     the split, and to none just after it: the metagraph has no links to place it by
     (Alg 7.2), so the cut leaves it out, and a plan from it would follow it alone. A
-    demo left out of the cut that was linked to demos of both sides before it, and to
-    none of the split's demos over the ``delta2`` points after its last link into it,
-    joins the side whose demos its next ``STRAY_WINDOW * delta2`` points lie nearer to,
+    demo left out of the cut that was linked to demos of both sides before it joins the
+    side of the split's demos it is linked to over the ``delta2`` points after its last
+    link into it (none when it is linked to both); linked to none of them there, it joins
+    the side whose demos its next ``STRAY_WINDOW * delta2`` points lie nearer to,
     point by point in the graph's space, when at least ``STRAY_VOTE`` of them agree; its
     split index is that last link's point. A demo linked only to one side, or to neither,
     before the split (one arriving from another strategy, or the demos of an earlier
@@ -816,7 +817,6 @@ def _with_strays(b: Bifurcation, lay: _Layout, points: np.ndarray, delta2: int) 
     if trees[0] is None or trees[1] is None:
         return b
     u, v = lay.links[:, 0], lay.links[:, 1]
-    involved = np.array(b.demos)
     added: list[list[int]] = [[], []]
     split = dict(b.split_index)
     for d in range(lay.T):
@@ -834,10 +834,15 @@ def _with_strays(b: Bifurcation, lay: _Layout, points: np.ndarray, delta2: int) 
             continue
         just_after = np.zeros(lay.P, dtype=bool)
         just_after[nxt[:delta2]] = True
-        if np.isin(np.r_[lay.demo[v[just_after[u]]], lay.demo[u[just_after[v]]]], involved).any():
-            continue  # it went on with some of them: the cut had its links to place it by
-        nearer_a = np.mean(trees[0].query(points[nxt])[0] < trees[1].query(points[nxt])[0])
-        side = 0 if nearer_a >= STRAY_VOTE else 1 if nearer_a <= 1.0 - STRAY_VOTE else None
+        went_on = set(np.r_[lay.demo[v[just_after[u]]], lay.demo[u[just_after[v]]]].tolist())
+        on_a, on_b = bool(went_on & set(sides[0])), bool(went_on & set(sides[1]))
+        if on_a or on_b:
+            # it went on linked to one side only: that side's, though it was linked over
+            # too few points before the split for the cut to hold it
+            side = None if on_a and on_b else 0 if on_a else 1
+        else:
+            nearer_a = np.mean(trees[0].query(points[nxt])[0] < trees[1].query(points[nxt])[0])
+            side = 0 if nearer_a >= STRAY_VOTE else 1 if nearer_a <= 1.0 - STRAY_VOTE else None
         if side is not None:
             added[side].append(d)
             split[d] = int(lay.index[z])

@@ -20,6 +20,7 @@ from scipy.spatial import cKDTree
 from pbd_core.model import Learner, TaskModel
 from pbd_core.questions import Question
 from pbd_msgs_py.read import iter_demo_dirs, read_demonstration
+from tests.generated import novice_set
 
 BAGS = Path(__file__).resolve().parents[1] / "bags"
 SPACES = ["joint", "workspace"]
@@ -212,3 +213,19 @@ def test_unanswered_plans_are_seeded_and_safe(learned, name: str) -> None:
         q = model.questions[0]
         da, db = _distances_past_split(model, q, p1.tool_positions)
         assert min(da, db) < 0.25 * max(da, db)
+
+
+@pytest.mark.slow
+def test_a_demo_that_strays_where_the_strategies_part_is_asked_about_with_its_own() -> None:
+    """A novice teacher9 set of seed 11: demo_002 (A1) makes a detour right where A1 and
+    A2 part, so it is linked to its peers over too few points before the split for the
+    cut to hold it; it goes on linked to A1's demo_000 only. The A1|A2 question now puts
+    it with A1 (it was in neither branch, and a plan from it took the default one), and
+    the questions are the ground truth's three splits."""
+    scenario, model = novice_set("teacher9", 11)
+    labels = dict(zip(scenario.names, scenario.labels, strict=True))
+    splits = scenario.to_json()["splits"]
+    found = [branch_labels(q, model, labels) for q in model.questions]
+    assert Counter(found) == Counter(truth(s) for s in splits)
+    for q in model.questions:
+        assert_pure(q, model, labels)

@@ -7,7 +7,7 @@ to the joints."""
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -529,32 +529,26 @@ def _retrace_turn_backs(robot: Robot, grid: OccupancyGrid, Q: np.ndarray, walk_t
     return out
 
 
-def _without_retraces(plan: Plan, robot: Robot, grid: OccupancyGrid) -> Plan:
-    """The walk without the stretches where it went out and came back over itself (it
-    followed a demo's backtrack where no other demo was near): from a pose to a later one
-    within half a step of it, when most poses between lie within `RETRACE_RADIUS` steps
-    of another pose between that is not their neighbour (the way out and the way back
-    pass each other; a loop of the task does not), the walk then sets off the same way
-    again (forward, back and forward: the way out of a touch point leads elsewhere), and
-    the straight segment that replaces the stretch passes the grid check."""
+def _without_returns(plan: Plan, robot: Robot, grid: OccupancyGrid | None, gap: int,
+                     returns: Callable[[np.ndarray, cKDTree, float, int, int], bool]) -> Plan:
+    """The walk without the stretches from a pose ``k`` to the last later one ``j`` (more
+    than ``gap`` poses on) within half a step of it for which ``returns(tool, tree, step,
+    k, j)`` holds (the walk's tool points, their k-d tree, the median step) and the
+    straight segment that replaces the stretch passes the grid check; the scan goes on
+    from ``j``."""
     tool = np.asarray(robot.tool_positions(plan.configurations), dtype=np.float64)
     n = len(tool)
-    step = float(np.median(np.linalg.norm(np.diff(tool, axis=0), axis=1)))
+    step = float(np.median(np.linalg.norm(np.diff(tool, axis=0), axis=1))) if n > 1 else 0.0
+    if step <= 0.0:
+        return plan
     tree = cKDTree(tool)
     keep = np.ones(n, dtype=bool)
     k = 0
-    while k < n - 4:
-        later = [j for j in tree.query_ball_point(tool[k], 0.5 * step) if j > k + 3]
+    while k < n - 1 - gap:
         cut = None
-        for j in sorted(later, reverse=True):
-            mid = np.arange(k + 1, j)
-            pairs = tree.query_ball_point(tool[mid], RETRACE_RADIUS * step)
-            folded = np.mean([any(abs(q - i) > 2 and k < q < j for q in pr)
-                              for i, pr in zip(mid.tolist(), pairs, strict=True)])
-            # and then goes the same way out again (a touch point's way out leads elsewhere)
-            again = j + 2 < n and all(float(np.linalg.norm(tool[j + m] - tool[k + m]))
-                                      <= RETRACE_RADIUS * step for m in (1, 2))
-            if folded >= 0.8 and again and (grid is None or bool(grid.segment_safe(
+        for j in sorted((j for j in tree.query_ball_point(tool[k], 0.5 * step) if j > k + gap),
+                        reverse=True):
+            if returns(tool, tree, step, k, j) and (grid is None or bool(grid.segment_safe(
                     robot, plan.configurations[k : k + 1], plan.configurations[j : j + 1])[0])):
                 cut = j
                 break
@@ -564,6 +558,51 @@ def _without_retraces(plan: Plan, robot: Robot, grid: OccupancyGrid) -> Plan:
         keep[k + 1 : cut] = False
         k = cut
     return plan if keep.all() else plan.subset(np.flatnonzero(keep))
+
+
+def _without_retraces(plan: Plan, robot: Robot, grid: OccupancyGrid) -> Plan:
+    """The walk without the stretches where it went out and came back over itself (it
+    followed a demo's backtrack where no other demo was near): from a pose to a later one
+    within half a step of it, when most poses between lie within `RETRACE_RADIUS` steps
+    of another pose between that is not their neighbour (the way out and the way back
+    pass each other; a loop of the task does not), the walk then sets off the same way
+    again (forward, back and forward: the way out of a touch point leads elsewhere), and
+    the straight segment that replaces the stretch passes the grid check."""
+
+    def retraced(tool: np.ndarray, tree: cKDTree, step: float, k: int, j: int) -> bool:
+        mid = np.arange(k + 1, j)
+        pairs = tree.query_ball_point(tool[mid], RETRACE_RADIUS * step)
+        folded = np.mean([any(abs(q - i) > 2 and k < q < j for q in pr)
+                          for i, pr in zip(mid.tolist(), pairs, strict=True)])
+        # and then goes the same way out again (a touch point's way out leads elsewhere)
+        again = j + 2 < len(tool) and all(float(np.linalg.norm(tool[j + m] - tool[k + m]))
+                                          <= RETRACE_RADIUS * step for m in (1, 2))
+        return bool(folded >= 0.8 and again)
+
+    return _without_returns(plan, robot, grid, 3, retraced)
+
+
+DITHER_RADIUS = 2.0
+"""Steps (tool path, median walk steps) within which the walk's poses between two
+visits of one place make a knot `_without_dithers` takes out."""
+
+
+def _without_dithers(plan: Plan, robot: Robot, grid: OccupancyGrid | None) -> Plan:
+    """The walk without the knots where it went to and fro on the spot: at a corner where
+    the walk lags its neighbours, the segment check (sec. 6.3) turns its steps back to a
+    demonstrated pose behind it until the neighbours are marched on (sec. 6.2). From a
+    pose to the last later one within half a step of it, when every pose between lies
+    within `DITHER_RADIUS` steps of it, the walk turns back at least twice between them
+    (a touch point turns back once) and the straight segment that replaces the knot
+    passes the grid check."""
+
+    def knot(tool: np.ndarray, tree: cKDTree, step: float, k: int, j: int) -> bool:
+        d = np.diff(tool[k : j + 2], axis=0)
+        turns_back = int(np.count_nonzero(np.einsum("ij,ij->i", d[:-1], d[1:]) < 0.0))
+        return turns_back >= 2 and float(np.max(np.linalg.norm(
+            tool[k + 1 : j] - tool[k], axis=1))) <= DITHER_RADIUS * step
+
+    return _without_returns(plan, robot, grid, 1, knot)
 
 
 def _without_stalls(plan: Plan, robot: Robot, grid: OccupancyGrid | None) -> Plan:
@@ -626,7 +665,8 @@ def follow_consensus(
     if (len(plan) < 5 or stiffness <= 0 or plan.consensus is None
             or len(plan.consensus) != len(plan)):
         return plan
-    plan = _without_retraces(_without_stalls(plan, robot, grid), robot, grid)
+    plan = _without_dithers(_without_retraces(_without_stalls(plan, robot, grid), robot, grid),
+                            robot, grid)
     Q0 = np.asarray(plan.configurations, dtype=np.float64)
     n = len(Q0)
     lower = np.asarray(robot.lower, dtype=np.float64)

@@ -659,6 +659,33 @@ def test_a_walk_led_by_the_other_branch_up_to_a_split_finds_its_own(tmp_path: Pa
         assert (geo.side_of_point(P, d2) < 0) == (lab[1] == "1"), demo
 
 
+def test_a_walk_that_goes_to_and_fro_at_a_corner_leaves_no_knot_in_the_plan(
+        tmp_path: Path) -> None:
+    """A novice maze set of seed 12, as read back from its bags: at two corners walks
+    lag their neighbours, and the segment check turns their steps back to a recorded
+    pose behind them until the neighbours march on. `follow_consensus` kept those knots
+    of a few millimetres, 1-3 rad of turning the task does not have: four of the six
+    plans were 16.2-16.9 1/m in mean curvature, the demos 17.3 and the noise-free paths
+    12.5. Now the knots are taken out before the plan is drawn onto the consensus:
+    every plan is at least half the way from the demos' mean curvature to the task's,
+    safe, at the goal."""
+    from pbd_core.scenarios import nominal_paths
+
+    _, model = novice_bags("maze", 12, tmp_path)
+    robot = model.robot
+    demos_k = np.concatenate([metrics.curvature(robot.tool_positions(t.configurations))
+                              for t in model.trajectories]).mean()
+    task_k = np.concatenate([metrics.curvature(P) for P in
+                             nominal_paths("maze", seed=12, teacher="novice")]).mean()
+    for demo in model.demo_names:
+        plan = model.plan(model.start_of(demo))
+        assert plan.reached_goal, f"{demo}: {plan.stop_reason}"
+        poses, segments = model.grid.path_safe(robot, plan.configurations)
+        assert poses.all() and segments.all(), demo
+        k = metrics.curvature(plan.tool_positions).mean()
+        assert (demos_k - k) / (demos_k - task_k) >= 0.5, (demo, k, demos_k, task_k)
+
+
 def test_every_plan_touches_every_point_the_demos_touch(tmp_path: Path) -> None:
     """A novice bumper set of seed 6, as read back from its bags: every demo comes within
     3.4 mm of each touch point. One point at the top of demo_000's third touch looked

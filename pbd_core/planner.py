@@ -62,6 +62,9 @@ FALLBACK_SPAN = 4
 """Points before and after each neighbour on its own demo whose recorded poses
 `_make_safe` tries when none of the neighbours' own poses can be reached
 (`_recorded_along`)."""
+FALLBACK_REACH = 2.0
+"""Lengths of the step's tool move within which, of the step's tool point, a
+demonstrated pose `_make_safe` falls back to is preferred."""
 CHECK_BATCH = 32
 """Most walk steps taken before their segments go to the occupancy grid in one call
 (`OccupancyGrid.segment_safe`, the poses of `OccupancyGrid.check_line`). From the first
@@ -778,7 +781,8 @@ def _make_safe(
     a radian, and the walk then finds no neighbour); else the last safe pose of the
     line when it makes progress; else the demonstrated pose of one of the neighbours
     (``fallback``, swept by the demos; none for a robot seen from a task frame,
-    `_recorded_fallback`) reached by a safe segment; else the same for the poses of
+    `_recorded_fallback`) reached by a safe segment, one whose tool point lies within
+    `FALLBACK_REACH` tool moves of the step's first; else the same for the poses of
     their demos a few points before and after them (``along()``, `_recorded_along`, only
     made when it is needed);
     else, from a safe ``q_prev`` on the edge of the swept space, ``q_prev`` moved off the edge
@@ -821,6 +825,14 @@ def _make_safe(
         if along is not None:
             yield along()
 
+    # a demonstrated pose whose tool point lies farther from the step's than
+    # `FALLBACK_REACH` times the step's tool move is taken only when no nearer one is
+    # safe to reach: near a corner the pose nearest the step in the joints can lie
+    # centimetres back along a demo
+    tool_new = np.asarray(robot.tool_position(q_new), dtype=np.float64)
+    reach = FALLBACK_REACH * float(np.linalg.norm(
+        tool_new - np.asarray(robot.tool_position(q_prev), dtype=np.float64)))
+    far = None
     for poses in recorded():
         if poses is None or not len(poses):
             continue
@@ -829,11 +841,18 @@ def _make_safe(
         F = F[np.argsort(np.linalg.norm(F - q_new, axis=1))]
         ok = grid.segment_safe(robot, np.repeat(q_prev[None], len(F), axis=0), F)
         if ok.any():
-            return F[int(np.argmax(ok))].copy(), 1, True
+            near = ok & (np.linalg.norm(np.asarray(robot.tool_positions(F)) - tool_new,
+                                        axis=1) <= reach)
+            if near.any():
+                return F[int(np.argmax(near))].copy(), 1, True
+            if far is None:
+                far = F[int(np.argmax(ok))].copy()
         if not from_safe:
             safe_pose = grid.poses_safe(robot, F)
             if safe_pose.any():
                 return F[int(np.argmax(safe_pose))].copy(), 1, False
+    if far is not None:
+        return far, 1, True
     if from_safe and sdf is not None:
         # on the edge of the swept space where it steps in: off the edge, to go on from
         # there, no farther than the step it replaces (the plan stays among its neighbours)

@@ -686,6 +686,26 @@ def test_a_walk_that_goes_to_and_fro_at_a_corner_leaves_no_knot_in_the_plan(
         assert (demos_k - k) / (demos_k - task_k) >= 0.5, (demo, k, demos_k, task_k)
 
 
+def test_a_walk_turned_back_at_a_corner_is_not_sent_centimetres_back(tmp_path: Path) -> None:
+    """A novice maze set of seed 1, as read back from its bags: at a corner the step of
+    two walks failed the segment check, and of the neighbours' recorded poses the one
+    nearest the step in the joints that a safe segment reached lay 22 mm back along its
+    demo. The walks went back and came again, and their plans were 2.9 % longer than
+    the noise-free path. A recorded pose near the step's tool point now comes first:
+    every plan is at most 2 % longer than its noise-free path, safe, at the goal."""
+    from pbd_core.scenarios import nominal_paths
+
+    _, model = novice_bags("maze", 1, tmp_path)
+    nominal = nominal_paths("maze", seed=1, teacher="novice")
+    for demo, task in zip(model.demo_names, nominal, strict=True):
+        plan = model.plan(model.start_of(demo))
+        assert plan.reached_goal, f"{demo}: {plan.stop_reason}"
+        poses, segments = model.grid.path_safe(model.robot, plan.configurations)
+        assert poses.all() and segments.all(), demo
+        over = metrics.path_length(plan.tool_positions) / metrics.path_length(task) - 1.0
+        assert over <= 0.02, (demo, over)
+
+
 def test_every_plan_touches_every_point_the_demos_touch(tmp_path: Path) -> None:
     """A novice bumper set of seed 6, as read back from its bags: every demo comes within
     3.4 mm of each touch point. One point at the top of demo_000's third touch looked

@@ -328,17 +328,12 @@ class _Walker:
             for t in touched:
                 visited[t] = False
         chosen = self._fill(chosen, self._metric_near(p_plus, ctx.widen_radius))
-        if chosen.size == 0:
-            chosen = self._farther(p_plus)
-        return chosen
+        return chosen if chosen.size else self._farther(p_plus)
 
     def replace(self, p: np.ndarray) -> np.ndarray:
         """The closest allowed points of each demo near ``p`` (at least three), used when
         every current neighbour heads into a forbidden branch (sec. 6.4)."""
-        order = self._metric_near(p, self.ctx.widen_radius)
-        if order.size == 0:
-            order = self._farther(p)
-        return order[: max(self.min_n, 1)]
+        return self._farther(p, (1.0, *FAR_WIDEN))
 
     def _metric_near(self, p: np.ndarray, radius: float) -> np.ndarray:
         """The closest valid point of each demo within ``radius`` of ``p`` and within
@@ -353,15 +348,16 @@ class _Walker:
         dn = np.linalg.norm(ctx.points[near] - p, axis=1)
         return near[closest_per_demo(near, dn, ctx.demo[near])]
 
-    def _farther(self, p: np.ndarray) -> np.ndarray:
-        """`_metric_near` at the multiples `FAR_WIDEN` of the widened radius, the first
+    def _farther(self, p: np.ndarray,
+                 factors: Sequence[float] = FAR_WIDEN) -> np.ndarray:
+        """`_metric_near` at the multiples ``factors`` of the widened radius, the first
         that finds any (at most ``min_n``): the last resort before the walk stops for
         want of neighbours. Before a split the walk may have followed the other branch's
         demos, which are no neighbours past it, to where the chosen branch's demos lie a
         little beyond the radius (sec. 6.4); the neighbours only steer, every step is
         still checked against the grid."""
         near = np.empty(0, dtype=np.int64)
-        for factor in FAR_WIDEN:
+        for factor in factors:
             near = self._metric_near(p, factor * self.ctx.widen_radius)
             if near.size:
                 break
@@ -829,9 +825,6 @@ def _make_safe(
     # `FALLBACK_REACH` times the step's tool move is taken only when no nearer one is
     # safe to reach: near a corner the pose nearest the step in the joints can lie
     # centimetres back along a demo
-    tool_new = np.asarray(robot.tool_position(q_new), dtype=np.float64)
-    reach = FALLBACK_REACH * float(np.linalg.norm(
-        tool_new - np.asarray(robot.tool_position(q_prev), dtype=np.float64)))
     far = None
     for poses in recorded():
         if poses is None or not len(poses):
@@ -839,14 +832,16 @@ def _make_safe(
         # the demonstrated poses, closest to q_new first
         F = np.asarray(poses, dtype=np.float64)
         F = F[np.argsort(np.linalg.norm(F - q_new, axis=1))]
-        ok = grid.segment_safe(robot, np.repeat(q_prev[None], len(F), axis=0), F)
-        if ok.any():
-            near = ok & (np.linalg.norm(np.asarray(robot.tool_positions(F)) - tool_new,
-                                        axis=1) <= reach)
-            if near.any():
-                return F[int(np.argmax(near))].copy(), 1, True
+        ok = np.flatnonzero(grid.segment_safe(robot, np.repeat(q_prev[None], len(F), axis=0),
+                                              F))
+        if ok.size:
+            ends = np.asarray(robot.tool_positions(np.stack([q_prev, q_new, *F[ok]])))
+            reach = FALLBACK_REACH * float(np.linalg.norm(ends[1] - ends[0]))
+            near = ok[np.linalg.norm(ends[2:] - ends[1], axis=1) <= reach]
+            if near.size:
+                return F[near[0]].copy(), 1, True
             if far is None:
-                far = F[int(np.argmax(ok))].copy()
+                far = F[ok[0]].copy()
         if not from_safe:
             safe_pose = grid.poses_safe(robot, F)
             if safe_pose.any():
